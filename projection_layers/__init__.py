@@ -1,0 +1,27 @@
+"""projection-layers: differentiable constraint-space projections for PyTorch.
+
+A projection g maps unconstrained parameters to a distribution that satisfies a constraint (a KL
+trust region, an entropy bound), so that a constrained maximisation of f becomes the unconstrained
+maximisation of f∘g by plain autograd (Akrour et al., "Constraint-Space Projection Direct Policy
+Search"). torch is the only dependency.
+"""
+
+from . import functional
+from .modules import (
+    GaussianEntropyKLProjection,
+    GaussianEntropyProjection,
+    GaussianKLProjection,
+    SoftmaxEntropyProjection,
+)
+from .validation import set_validate_args
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "GaussianEntropyKLProjection",
+    "GaussianEntropyProjection",
+    "GaussianKLProjection",
+    "SoftmaxEntropyProjection",
+    "functional",
+    "set_validate_args",
+]

@@ -1,0 +1,264 @@
+r"""KL trust-region projections of Sec. 3: dampen the covariance, then the mean.
+
+Let :math:`\pi = \mathcal N(\mu, \Sigma)`, :math:`q = \mathcal N(\mu_q, \Sigma_q)` and
+:math:`\mathrm{KL}(\pi\|q) = m + r + e` (mean, rotation and entropy parts, see
+:mod:`projection_layers.gaussian`). If :math:`\mathrm{KL} \le \epsilon` the input is returned
+unchanged. Otherwise
+
+1. the covariance is interpolated, :math:`\Sigma' = (1-\eta_2)\Sigma_q + \eta_2\Sigma`, which makes
+   the rotation part exactly linear, :math:`r' = \eta_2 r`;
+2. the mean is interpolated, :math:`\mu' = \mu_q + \eta_1(\mu-\mu_q)`, with
+   :math:`\eta_1 = \sqrt{t_1/m}`, :math:`t_1 = \epsilon - e' - r'`, if :math:`m > t_1`
+   (:math:`m' = \eta_1^2 m = t_1`, so the KL is then exactly :math:`\epsilon`).
+
+Why the bound holds. :math:`-\log|\cdot|` is convex, so
+:math:`e(\Sigma') \le \eta_2\, e(\Sigma)`, and :math:`c(\Sigma) = r + e = \mathrm{KL}(\mathcal
+N(\mu_q,\Sigma)\|q)` is convex in :math:`\eta_2` with :math:`c(0) = 0`, so
+:math:`c(\Sigma') \le \eta_2\, c(\Sigma)`. Each projection picks :math:`\eta_2 \in (0, 1)` so that
+:math:`r' + e' \le \epsilon`; then :math:`t_1 \ge 0` and the mean step brings the total to at most
+:math:`\epsilon`.
+
+When the result lies strictly inside. If after step 1 the mean part is already small
+(:math:`m \le t_1`) the mean is kept and :math:`\mathrm{KL} = m + r' + e' < \epsilon`; the
+interpolation itself is exact only for the rotation part (:math:`e' < \eta_2 e` unless
+:math:`\Sigma \propto \Sigma_q`), which is the slack the paper describes (the equation
+:math:`x + \log x = y`). Whenever the mean moves (:math:`m > t_1`) the KL is exactly
+:math:`\epsilon`.
+
+Numerics. The diagonal case runs in log-std space (``logaddexp``/``expm1``), so log-stds of
+:math:`\pm 20` stay finite in float32. The full case gets the Cholesky factor of
+:math:`\Sigma' = A_q[(1-\eta_2)I + \eta_2 MM^T]A_q^T`, :math:`M = A_q^{-1}A`, from a QR
+decomposition of :math:`[\sqrt{1-\eta_2}\,I;\ \sqrt{\eta_2}M^T]`, which never squares M (a
+Cholesky of :math:`MM^T` would fail for ill-conditioned inputs). Both sides of every
+``torch.where`` are computed on safe operands, so inactive branches give zero, not NaN, gradients.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from .entropy import projected_log_std
+from .gaussian import LOG_2PI_E, kl_parts_log_std
+from .validation import (
+    as_bound,
+    check_cholesky_diagonal,
+    check_eps_beta,
+    check_last_dim,
+    check_positive,
+    covariance_kind,
+)
+
+# eta2 from (m, r, e, eps, active): the covariance share of the KL budget.
+Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
+
+
+def _eta2_entropy_kl(m: Tensor, r: Tensor, e: Tensor, eps: Tensor, active: Tensor) -> Tensor:
+    r"""Sec. 3: :math:`t_2 = r\,\frac{\epsilon-\max(e,0)}{m+r}`, so
+    :math:`\eta_2 = t_2/r = \frac{\epsilon - \max(e, 0)}{m + r}`.
+
+    With :math:`e \le \beta < \epsilon` (the entropy projection ran first) and
+    :math:`m + r + e > \epsilon` this lies in (0, 1), and
+    :math:`r' + e' \le \eta_2(r + \max(e,0)) \le \epsilon`.
+    """
+    denom = torch.where(active, m + r, torch.ones_like(m))
+    return torch.where(active, (eps - e.clamp_min(0)) / denom, torch.zeros_like(m))
+
+
+def _eta2_kl(m: Tensor, r: Tensor, e: Tensor, eps: Tensor, active: Tensor) -> Tensor:
+    r"""KL only: :math:`\eta_2 = \epsilon/(m + c)` with :math:`c = r + e \ge 0`, so that
+    :math:`c(\Sigma') \le \eta_2 c = \epsilon\, c/(m+c)` (convexity) and the mean keeps the rest."""
+    denom = torch.where(active, m + r + e, torch.ones_like(m))
+    return torch.where(active, eps / denom, torch.zeros_like(m))
+
+
+def _mean_step(
+    mean: Tensor, q_mean: Tensor, m: Tensor, cov_kl: Tensor, eps: Tensor, active: Tensor
+) -> Tensor:
+    """Step 2: shrink the mean so that m' = eps - (r' + e') where the KL still exceeds eps."""
+    t1 = eps - cov_kl
+    move = active & (m > t1)
+    m_safe = torch.where(move, m, torch.ones_like(m))
+    ratio = (t1 / m_safe).clamp(torch.finfo(m.dtype).tiny, 1.0)
+    eta1 = torch.where(move, ratio.sqrt(), torch.ones_like(m))
+    return q_mean + eta1.unsqueeze(-1) * (mean - q_mean)
+
+
+def _dampen_diag(
+    mean: Tensor,
+    log_std: Tensor,
+    q_mean: Tensor,
+    q_log_std: Tensor,
+    eps: Tensor,
+    eta2_rule: Eta2Rule,
+) -> tuple[Tensor, Tensor]:
+    m, r, e = kl_parts_log_std(mean, log_std, q_mean, q_log_std)
+    active = (m + r + e) > eps
+    eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
+    # log of (1 - eta2) sigma_q^2 + eta2 sigma^2, relative to sigma_q^2, on safe operands
+    eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5)).unsqueeze(-1)
+    rho = log_std - q_log_std
+    log_mix = torch.logaddexp(torch.log1p(-eta2_s), eta2_s.log() + 2.0 * rho)
+    new_log_std = torch.where(active.unsqueeze(-1), q_log_std + 0.5 * log_mix, log_std)
+    m2, r2, e2 = kl_parts_log_std(mean, new_log_std, q_mean, q_log_std)
+    new_mean = _mean_step(mean, q_mean, m, r2 + e2, eps, active)
+    return new_mean, new_log_std.exp()
+
+
+def _dampen_full(
+    mean: Tensor,
+    scale_tril: Tensor,
+    log_diag: Tensor,
+    q_mean: Tensor,
+    q_scale_tril: Tensor,
+    eps: Tensor,
+    eta2_rule: Eta2Rule,
+) -> tuple[Tensor, Tensor]:
+    d = mean.shape[-1]
+    batch = torch.broadcast_shapes(
+        mean.shape[:-1], q_mean.shape[:-1], scale_tril.shape[:-2], q_scale_tril.shape[:-2]
+    )
+    q_tril = q_scale_tril.expand(*batch, d, d)
+    diff = (mean - q_mean).expand(*batch, d)
+    z = torch.linalg.solve_triangular(q_tril, diff.unsqueeze(-1), upper=False)
+    m = 0.5 * z.square().sum((-2, -1))
+    rel = torch.linalg.solve_triangular(q_tril, scale_tril.expand(*batch, d, d), upper=False)
+    r = 0.5 * (rel.square().sum((-2, -1)) - d)
+    q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log().sum(-1)
+    e = (q_log_diag - log_diag.sum(-1)).expand(batch)
+    active = (m + r + e) > eps
+    eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
+    # safe operand: sqrt'(0) is infinite, and 0 * inf poisons the gradient of inactive elements
+    eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5))
+    # chol((1 - eta2) I + eta2 M M^T) from QR of [sqrt(1 - eta2) I; sqrt(eta2) M^T]
+    eye = torch.eye(d, dtype=mean.dtype, device=mean.device).expand(*batch, d, d)
+    stacked = torch.cat(
+        [
+            torch.sqrt(1.0 - eta2_s)[..., None, None] * eye,
+            torch.sqrt(eta2_s)[..., None, None] * rel.transpose(-2, -1),
+        ],
+        dim=-2,
+    )
+    upper = torch.linalg.qr(stacked, mode="r").R
+    sign = torch.where(torch.diagonal(upper, dim1=-2, dim2=-1) < 0, -1.0, 1.0).to(mean.dtype)
+    inner = (sign.unsqueeze(-1) * upper).transpose(-2, -1)
+    inner_log_diag = torch.diagonal(inner, dim1=-2, dim2=-1).abs().log()
+    r2 = 0.5 * (inner.square().sum((-2, -1)) - d)
+    e2 = -inner_log_diag.sum(-1)
+    new_tril = torch.where(active[..., None, None], q_tril @ inner, scale_tril.expand(*batch, d, d))
+    new_mean = _mean_step(mean.expand(*batch, d), q_mean, m, r2 + e2, eps, active)
+    return new_mean, new_tril
+
+
+def _check_inputs(
+    mean_param: Tensor, tril_param: Tensor, q_mean: Tensor, q_scale_tril: Tensor
+) -> bool:
+    diagonal = covariance_kind(q_mean, q_scale_tril)
+    d = q_mean.shape[-1]
+    check_last_dim("mean_param", mean_param, d)
+    check_last_dim("tril_param", tril_param, d, trailing=1 if diagonal else 2)
+    q_diag = q_scale_tril if diagonal else torch.diagonal(q_scale_tril, dim1=-2, dim2=-1)
+    check_cholesky_diagonal("q_scale_tril" if not diagonal else "q_scale_tril (q's std)", q_diag)
+    return diagonal
+
+
+def entropy_kl_projection(
+    mean_param: Tensor,
+    tril_param: Tensor,
+    q_mean: Tensor,
+    q_scale_tril: Tensor,
+    eps: float | Tensor,
+    beta: float | Tensor,
+) -> tuple[Tensor, Tensor]:
+    r"""The combined projection of Sec. 3: entropy bound (Prop. 2), then KL bound.
+
+    Returns :math:`\pi` with :math:`\mathrm{KL}(\pi\|q) \le \epsilon` (Eq. 2) and
+    :math:`\mathcal H(q) - \mathcal H(\pi) \le \beta` (Eq. 3) for every batch element; inputs that
+    already satisfy both come back unchanged. See the module docstring for why the bound holds and
+    when the result lies strictly inside it.
+
+    Args:
+        mean_param: unconstrained mean ``[..., d]``.
+        tril_param: ``[..., d, d]`` (diagonal: :math:`\lambda`, the log Cholesky diagonal before
+            projection; strictly lower part: off-diagonal entries; upper part ignored), or
+            :math:`\lambda` ``[..., d]`` for diagonal covariances.
+        q_mean: mean of q ``[..., d]``.
+        q_scale_tril: Cholesky factor of q ``[..., d, d]``, or q's std ``[..., d]`` (diagonal case).
+        eps: KL bound, > 0.
+        beta: entropy-loss bound, in [0, eps).
+
+    Returns:
+        ``(mean, scale_tril)``, or ``(mean, std)`` in the diagonal case.
+
+    Raises:
+        ValueError: on eps <= 0, beta < 0, beta >= eps, mismatched shapes, or a non-positive
+            diagonal in ``q_scale_tril``.
+    """
+    check_eps_beta(eps, beta)
+    diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
+    eps_t = as_bound(eps, q_mean)
+    beta_t = as_bound(beta, q_mean)
+    d = q_mean.shape[-1]
+    if diagonal:
+        q_log_std = q_scale_tril.log()
+        c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta_t
+        log_std = projected_log_std(tril_param, c)
+        return _dampen_diag(mean_param, log_std, q_mean, q_log_std, eps_t, _eta2_entropy_kl)
+    q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
+    c = 0.5 * d * LOG_2PI_E + q_log_diag.sum(-1) - beta_t
+    log_diag = projected_log_std(torch.diagonal(tril_param, dim1=-2, dim2=-1), c)
+    scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
+    return _dampen_full(
+        mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_entropy_kl
+    )
+
+
+def kl_projection(
+    mean_param: Tensor,
+    tril_param: Tensor,
+    q_mean: Tensor,
+    q_scale_tril: Tensor,
+    eps: float | Tensor,
+) -> tuple[Tensor, Tensor]:
+    r"""KL bound only: :math:`\mathrm{KL}(\pi\|q) \le \epsilon`, no entropy bound.
+
+    The parameters map to a Gaussian by :math:`A_{ii} = \exp(\lambda_i)` (no entropy shift), then
+    the covariance and mean are dampened as in Sec. 3, with the covariance's share of the budget
+    :math:`\eta_2 = \epsilon/\mathrm{KL}` (see :func:`_eta2_kl`; the paper's rule needs
+    :math:`e \le \beta < \epsilon`, which does not hold without an entropy bound).
+
+    Args and returns as :func:`entropy_kl_projection`, without ``beta``.
+    """
+    check_positive("eps", eps)
+    diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
+    eps_t = as_bound(eps, q_mean)
+    if diagonal:
+        return _dampen_diag(mean_param, tril_param, q_mean, q_scale_tril.log(), eps_t, _eta2_kl)
+    log_diag = torch.diagonal(tril_param, dim1=-2, dim2=-1)
+    scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
+    return _dampen_full(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_kl)
+
+
+def entropy_kl_inverse(q_mean: Tensor, q_scale_tril: Tensor) -> tuple[Tensor, Tensor]:
+    r"""Parameters that :func:`entropy_kl_projection` (and :func:`kl_projection`) map back to q.
+
+    With them the entropy shift is zero (:math:`h = \beta \ge 0`) and the KL is zero, so both
+    projections are the identity: this is the starting point of each update.
+
+    Args:
+        q_mean: ``[..., d]``.
+        q_scale_tril: ``[..., d, d]`` Cholesky factor, or std ``[..., d]``.
+
+    Returns:
+        ``(mean_param, tril_param)``: a copy of ``q_mean``, and ``tril_param`` with
+        :math:`\log A_{q,ii}` on its diagonal and q's off-diagonal entries below it (or
+        :math:`\log\sigma_q` in the diagonal case).
+    """
+    diagonal = covariance_kind(q_mean, q_scale_tril)
+    q_diag = q_scale_tril if diagonal else torch.diagonal(q_scale_tril, dim1=-2, dim2=-1)
+    check_cholesky_diagonal("q_scale_tril", q_diag)
+    if diagonal:
+        return q_mean.clone(), q_scale_tril.log()
+    return q_mean.clone(), torch.tril(q_scale_tril, -1) + torch.diag_embed(q_diag.log())

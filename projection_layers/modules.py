@@ -1,0 +1,194 @@
+"""``torch.nn.Module`` front-ends of the projections, one small module per constraint.
+
+Each module stores its bounds (``min_entropy`` as a buffer, so it is saved with ``state_dict`` and
+moved with ``.to()``) and calls the functional form in :mod:`projection_layers.functional`.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .entropy import entropy_projection, entropy_projection_diag
+from .kl import entropy_kl_inverse, entropy_kl_projection, kl_projection
+from .softmax import softmax_entropy_projection
+from .validation import check_eps_beta, check_positive
+
+
+class _BoundMixin(nn.Module):
+    """Holds ``min_entropy`` in a float64 buffer (not a parameter) with a float property."""
+
+    _min_entropy: Tensor
+
+    def _init_bound(self, min_entropy: float | Tensor) -> None:
+        self.register_buffer(
+            "_min_entropy", torch.as_tensor(min_entropy, dtype=torch.float64).clone()
+        )
+
+    @property
+    def min_entropy(self) -> float | Tensor:
+        """The bound in force: a float for a scalar bound, else the tensor."""
+        b = self._min_entropy
+        return float(b) if b.dim() == 0 else b
+
+    @min_entropy.setter
+    def min_entropy(self, value: float | Tensor) -> None:
+        self._check_bound(value)
+        value = torch.as_tensor(value, dtype=torch.float64, device=self._min_entropy.device)
+        if value.shape == self._min_entropy.shape:
+            self._min_entropy.copy_(value)
+        else:
+            self._min_entropy = value.clone()
+
+    def _check_bound(self, value: float | Tensor) -> None:
+        if not bool(torch.isfinite(torch.as_tensor(value)).all()):
+            raise ValueError(f"min_entropy must be finite, got {value}")
+
+    def _bound(self, override: float | Tensor | None, like: Tensor) -> Tensor | float:
+        if override is not None:
+            return override
+        return self._min_entropy.to(like.dtype)
+
+
+class GaussianEntropyProjection(_BoundMixin):
+    r"""Entropy bound :math:`\mathcal H(\pi) \ge c` (Prop. 2) or :math:`= c` (Prop. 1).
+
+    ``forward(lam) -> std`` for diagonal Gaussians (``lam [..., d]``, the unconstrained log-stds),
+    or ``forward(tril_param) -> scale_tril`` with ``diagonal=False`` (only the Cholesky diagonal
+    is altered). See :func:`projection_layers.functional.entropy_projection`.
+
+    Args:
+        min_entropy: the bound c (float, or a tensor broadcasting with the batch dimensions).
+        equality: Prop. 1 (entropy exactly c) if True, else Prop. 2 (at least c).
+        diagonal: the parameterisation: ``lam [..., d] -> std`` (True) or
+            ``tril_param [..., d, d] -> scale_tril`` (False).
+
+    Example:
+        >>> proj = GaussianEntropyProjection(min_entropy=0.0)
+        >>> std = proj(torch.full((4, 3), -5.0))   # entropy raised to 0 for each of 4 rows
+    """
+
+    def __init__(
+        self, min_entropy: float | Tensor, equality: bool = False, diagonal: bool = True
+    ) -> None:
+        super().__init__()
+        self._check_bound(min_entropy)
+        self._init_bound(min_entropy)
+        self.equality = bool(equality)
+        self.diagonal = bool(diagonal)
+
+    def forward(self, param: Tensor, min_entropy: float | Tensor | None = None) -> Tensor:
+        """Project ``param``; ``min_entropy`` overrides the stored bound for this call."""
+        bound = self._bound(min_entropy, param)
+        if self.diagonal:
+            return entropy_projection_diag(param, bound, self.equality)
+        return entropy_projection(param, bound, self.equality)
+
+    def extra_repr(self) -> str:
+        return f"min_entropy={self.min_entropy}, equality={self.equality}, diagonal={self.diagonal}"
+
+
+class SoftmaxEntropyProjection(_BoundMixin):
+    r"""Entropy bound :math:`\mathcal H(\pi(\cdot|s)) \ge \beta` for soft-max policies (Sec. 6).
+
+    ``forward(logits [..., n]) -> log_probs [..., n]``, equal to ``log_softmax(logits)`` where the
+    bound already holds. See :func:`projection_layers.functional.softmax_entropy_projection`.
+
+    Args:
+        min_entropy: :math:`\beta \le \log n` (checked on the first call, when n is known).
+
+    Example:
+        >>> proj = SoftmaxEntropyProjection(min_entropy=0.5)
+        >>> log_p = proj(torch.tensor([[10.0, 0.0, 0.0]]))
+        >>> dist = torch.distributions.Categorical(logits=log_p)
+    """
+
+    def __init__(self, min_entropy: float | Tensor) -> None:
+        super().__init__()
+        self._check_bound(min_entropy)
+        self._init_bound(min_entropy)
+
+    def forward(self, logits: Tensor, min_entropy: float | Tensor | None = None) -> Tensor:
+        """Project ``logits``; ``min_entropy`` overrides the stored bound for this call."""
+        return softmax_entropy_projection(logits, self._bound(min_entropy, logits))
+
+    def extra_repr(self) -> str:
+        return f"min_entropy={self.min_entropy}"
+
+
+class _TrustRegion(nn.Module):
+    def inverse(self, q_mean: Tensor, q_scale_tril: Tensor) -> tuple[Tensor, Tensor]:
+        """Parameters ``(mean_param, tril_param)`` that this layer maps back to q exactly."""
+        return entropy_kl_inverse(q_mean, q_scale_tril)
+
+
+class GaussianKLProjection(_TrustRegion):
+    r"""KL trust region :math:`\mathrm{KL}(\pi\|q) \le \epsilon` without an entropy bound.
+
+    ``forward(mean_param, tril_param, q_mean, q_scale_tril) -> (mean, scale_tril)`` (or
+    ``(mean, std)`` when ``q_scale_tril`` is q's std). See
+    :func:`projection_layers.functional.kl_projection`.
+
+    Args:
+        eps: the KL bound, > 0.
+    """
+
+    def __init__(self, eps: float) -> None:
+        super().__init__()
+        check_positive("eps", eps)
+        self.eps = float(eps)
+
+    def forward(
+        self, mean_param: Tensor, tril_param: Tensor, q_mean: Tensor, q_scale_tril: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        return kl_projection(mean_param, tril_param, q_mean, q_scale_tril, self.eps)
+
+    def extra_repr(self) -> str:
+        return f"eps={self.eps}"
+
+
+class GaussianEntropyKLProjection(_TrustRegion):
+    r"""The projection of Sec. 3: :math:`\mathrm{KL}(\pi\|q)\le\epsilon` and
+    :math:`\mathcal H(q)-\mathcal H(\pi)\le\beta` (Eqs. 2-3) for every batch element.
+
+    ``forward(mean_param, tril_param, q_mean, q_scale_tril) -> (mean, scale_tril)``; with a
+    diagonal q (``q_scale_tril`` = q's std ``[..., d]``, ``tril_param`` = lambda ``[..., d]``) it
+    returns ``(mean, std)``. ``inverse(q_mean, q_scale_tril)`` gives the parameters that map to q
+    (the start of each update). Gradient ascent on ``L(proj(params))`` is then unconstrained.
+    See :func:`projection_layers.functional.entropy_kl_projection` for the math.
+
+    Args:
+        eps: the KL bound, > 0.
+        beta: the entropy-loss bound, ``0 <= beta < eps`` (for beta >= eps the entropy bound is
+            superfluous and the paper's covariance step is not defined).
+
+    Example:
+        >>> proj = GaussianEntropyKLProjection(eps=0.1, beta=0.05)
+        >>> mean_p, tril_p = proj.inverse(q_mean, q_scale_tril)
+        >>> mean_p.requires_grad_(); tril_p.requires_grad_()
+        >>> mean, scale_tril = proj(mean_p, tril_p, q_mean, q_scale_tril)
+    """
+
+    def __init__(self, eps: float, beta: float) -> None:
+        super().__init__()
+        check_eps_beta(eps, beta)
+        self.eps = float(eps)
+        self.beta = float(beta)
+
+    def forward(
+        self, mean_param: Tensor, tril_param: Tensor, q_mean: Tensor, q_scale_tril: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        return entropy_kl_projection(
+            mean_param, tril_param, q_mean, q_scale_tril, self.eps, self.beta
+        )
+
+    def extra_repr(self) -> str:
+        return f"eps={self.eps}, beta={self.beta}"
+
+
+__all__ = [
+    "GaussianEntropyKLProjection",
+    "GaussianEntropyProjection",
+    "GaussianKLProjection",
+    "SoftmaxEntropyProjection",
+]

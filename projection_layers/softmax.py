@@ -1,0 +1,103 @@
+r"""Entropy projection of soft-max distributions (Sec. 6).
+
+For logits :math:`z \in \mathbb R^n` with probabilities :math:`r = \operatorname{softmax}(z)` and a
+bound :math:`\beta \le \log n`,
+
+.. math::
+    g_\beta(z) = \begin{cases} r & \mathcal H(r) \ge \beta \\
+    \alpha r + (1-\alpha)\,u, \quad \alpha = \frac{\log n - \beta}{\log n - \mathcal H(r)} &
+    \text{otherwise}\end{cases}
+
+with u uniform. Since the entropy of a mixture is at least the mixture of the entropies,
+:math:`\mathcal H(g_\beta(z)) \ge \alpha\mathcal H(r) + (1-\alpha)\log n = \beta`; the inequality
+is strict unless r = u, so where the bound is active the result lies strictly inside it.
+
+Everything runs in log space: :math:`\log r` from ``log_softmax`` and the mixture from
+``logaddexp(log α + log r, log(1-α) - log n)``, so logits of :math:`\pm 10^4` give finite values and
+gradients. The mixture weight is one closed-form scalar per distribution: no iteration.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from .validation import _can_inspect, as_bound
+
+
+def softmax_entropy(logits: Tensor) -> Tensor:
+    r"""Entropy :math:`-\sum_i r_i\log r_i` of ``softmax(logits)``, ``[...]``, in log space."""
+    log_p = torch.log_softmax(logits, dim=-1)
+    return -(log_p.exp() * log_p).sum(-1)
+
+
+def _check_min_entropy(min_entropy: float | Tensor, n: int) -> None:
+    log_n = math.log(n)
+    if isinstance(min_entropy, Tensor):
+        if _can_inspect(min_entropy) and not bool((min_entropy <= log_n + 1e-12).all()):
+            raise ValueError(
+                f"min_entropy must be <= log(n) = {log_n:.6g} for n = {n} actions "
+                f"(allowed range (-inf, log n]), got max {float(min_entropy.max())}"
+            )
+    elif not min_entropy <= log_n + 1e-12:
+        raise ValueError(
+            f"min_entropy must be <= log(n) = {log_n:.6g} for n = {n} actions "
+            f"(allowed range (-inf, log n]), got {min_entropy}"
+        )
+
+
+def softmax_mixture_weight(
+    log_p: Tensor, min_entropy: float | Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""Closed-form :math:`\alpha` of Sec. 6 and where it applies.
+
+    Args:
+        log_p: normalised log-probabilities ``[..., n]``.
+        min_entropy: :math:`\beta`.
+
+    Returns:
+        ``(alpha, active, entropy)``, each ``[...]``: alpha is 1 where the bound already holds.
+    """
+    n = log_p.shape[-1]
+    log_n = math.log(n)
+    beta = as_bound(min_entropy, log_p)
+    entropy = -(log_p.exp() * log_p).sum(-1)
+    active = entropy < beta
+    denom = torch.where(active, log_n - entropy, torch.ones_like(entropy))
+    alpha = torch.where(active, (log_n - beta) / denom, torch.ones_like(entropy)).clamp(0.0, 1.0)
+    return alpha, active, entropy
+
+
+def mix_with_uniform(log_p: Tensor, alpha: Tensor, active: Tensor) -> Tensor:
+    r""":math:`\log(\alpha r + (1-\alpha)/n)` where ``active``, else ``log_p`` (safe operands)."""
+    n = log_p.shape[-1]
+    tiny = torch.finfo(log_p.dtype).tiny
+    alpha_s = torch.where(active, alpha, torch.full_like(alpha, 0.5)).unsqueeze(-1)
+    log_alpha = alpha_s.clamp_min(tiny).log()
+    log_rest = (1.0 - alpha_s).clamp_min(tiny).log() - math.log(n)
+    mixed = torch.logaddexp(log_alpha + log_p, log_rest)
+    return torch.where(active.unsqueeze(-1), mixed, log_p)
+
+
+def softmax_entropy_projection(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
+    r"""Sec. 6: log-probabilities of a distribution with entropy :math:`\ge` ``min_entropy``.
+
+    Args:
+        logits: unnormalised logits ``[..., n]``.
+        min_entropy: :math:`\beta \le \log n`; a float or a tensor broadcasting with
+            ``logits[..., 0]`` (one bound per state).
+
+    Returns:
+        Log-probabilities ``[..., n]``; equal to ``log_softmax(logits)`` where the bound holds.
+
+    Raises:
+        ValueError: if ``min_entropy > log n`` or ``logits`` has no action dimension.
+    """
+    if logits.dim() < 1 or logits.shape[-1] < 1:
+        raise ValueError(f"logits must have shape [..., n] with n >= 1, got {tuple(logits.shape)}")
+    _check_min_entropy(min_entropy, logits.shape[-1])
+    log_p = torch.log_softmax(logits, dim=-1)
+    alpha, active, _ = softmax_mixture_weight(log_p, min_entropy)
+    return mix_with_uniform(log_p, alpha, active)
