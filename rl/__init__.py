@@ -1,0 +1,25 @@
+"""Reinforcement learning on top of :mod:`projection_layers`.
+
+Subpackages: :mod:`rl.search` (direct policy search: ProjectionPS, REPS, MORE) and :mod:`rl.envs`
+(BitFlip and the toy objectives). ``rl.PPOInq`` and ``rl.TRPOInq`` are resolved lazily from
+:mod:`rl.algos`, so ``import rl.search`` never imports Stable-Baselines3.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__all__ = ["PPOInq", "TRPOInq"]
+
+_LAZY = {"PPOInq": "rl.algos", "TRPOInq": "rl.algos"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'rl' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + list(_LAZY))
