@@ -40,6 +40,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from ._ops import logaddexp
 from .entropy import projected_log_std
 from .gaussian import LOG_2PI_E, kl_parts_log_std
 from .validation import (
@@ -100,7 +101,7 @@ def _dampen_diag(
     # log of (1 - eta2) sigma_q^2 + eta2 sigma^2, relative to sigma_q^2, on safe operands
     eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5)).unsqueeze(-1)
     rho = log_std - q_log_std
-    log_mix = torch.logaddexp(torch.log1p(-eta2_s), eta2_s.log() + 2.0 * rho)
+    log_mix = logaddexp(torch.log1p(-eta2_s), eta2_s.log() + 2.0 * rho)
     new_log_std = torch.where(active.unsqueeze(-1), q_log_std + 0.5 * log_mix, log_std)
     m2, r2, e2 = kl_parts_log_std(mean, new_log_std, q_mean, q_log_std)
     new_mean = _mean_step(mean, q_mean, m, r2 + e2, eps, active)
@@ -141,7 +142,7 @@ def _dampen_full(
         ],
         dim=-2,
     )
-    upper = torch.linalg.qr(stacked, mode="r").R
+    upper = torch.linalg.qr(stacked, mode="reduced").R
     sign = torch.where(torch.diagonal(upper, dim1=-2, dim2=-1) < 0, -1.0, 1.0).to(mean.dtype)
     inner = (sign.unsqueeze(-1) * upper).transpose(-2, -1)
     inner_log_diag = torch.diagonal(inner, dim1=-2, dim2=-1).abs().log()

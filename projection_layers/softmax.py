@@ -24,6 +24,7 @@ import math
 import torch
 from torch import Tensor
 
+from ._ops import logaddexp
 from .validation import _can_inspect, as_bound
 
 
@@ -77,7 +78,7 @@ def mix_with_uniform(log_p: Tensor, alpha: Tensor, active: Tensor) -> Tensor:
     alpha_s = torch.where(active, alpha, torch.full_like(alpha, 0.5)).unsqueeze(-1)
     log_alpha = alpha_s.clamp_min(tiny).log()
     log_rest = (1.0 - alpha_s).clamp_min(tiny).log() - math.log(n)
-    mixed = torch.logaddexp(log_alpha + log_p, log_rest)
+    mixed = logaddexp(log_alpha + log_p, log_rest)
     return torch.where(active.unsqueeze(-1), mixed, log_p)
 
 
