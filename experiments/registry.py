@@ -1,0 +1,8 @@
+"""Registered experiments: name (the ``experiment:`` value of a config) -> module path.
+
+To add an experiment, append one line ``"<name>": "experiments.<module>",`` to the dict.
+"""
+
+EXPERIMENTS: dict[str, str] = {
+    "demo": "experiments.demo",
+}
