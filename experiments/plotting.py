@@ -117,9 +117,9 @@ def save_band_plot(
     fig = Figure(figsize=figsize, layout="constrained")
     ax = fig.add_subplot()
     for label, curves in series.items():
-        mean, _ = mean_std(curves)
-        xs = np.arange(mean.shape[0]) if x is None else x
         try:
+            mean, _ = mean_std(curves)
+            xs = np.arange(mean.shape[0]) if x is None else x
             plot_mean_std(ax, xs, curves, label=label)
         except ValueError as e:
             raise ValueError(f"series {label!r}: {e}") from e

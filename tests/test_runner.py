@@ -340,3 +340,22 @@ def test_kill_and_resume(tmp_path, write_module):
     assert [p.name for p in files] == [f"i={i},seed={i}.json" for i in range(6)]
     assert {k: v for k, v in _stats(files).items() if k in before} == before
     assert (out / "report.txt").read_text() == "0 1 2 3 4 5"
+
+
+def test_plotting_helpers(tmp_path):
+    from experiments.plotting import format_mean_std, markdown_table, save_band_plot, write_table
+
+    assert markdown_table(["a", "b"], [[1.23456, "x|y"], [None, 2]]) == (
+        "| a    | b    |\n|------|------|\n| 1.23 | x\\|y |\n| None | 2    |\n"
+    )
+    with pytest.raises(ValueError, match=r"rows\[0\] has 1 cells"):
+        markdown_table(["a", "b"], [[1]])
+    assert format_mean_std([1.0, 3.0]) == "2 ± 1" and format_mean_std([]) == "n/a"
+    text = write_table(tmp_path / "t.md", ["k"], [[0.5]], title="T")
+    assert text == (tmp_path / "t.md").read_text() == "## T\n\n| k   |\n|-----|\n| 0.5 |\n"
+    path = save_band_plot(tmp_path / "p.png", {"a": [[1, 2, 3], [2, 3, 4]]}, x=[0, 5, 10])
+    assert path.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="series 'b'"):
+        save_band_plot(tmp_path / "q.png", {"b": [[1, 2, 3]]}, x=[0, 1])
+    with pytest.raises(ValueError, match="series 'c': curves must have equal lengths"):
+        save_band_plot(tmp_path / "r.png", {"c": [[1, 2, 3], [1, 2]]})
