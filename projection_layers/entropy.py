@@ -19,8 +19,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._fast import entropy_projection_diag_fast
 from .gaussian import LOG_2PI_E
-from .validation import as_bound
+from .validation import as_bound, is_plain_eager
 
 
 def entropy_shift(lam: Tensor, min_entropy: float | Tensor, equality: bool = False) -> Tensor:
@@ -56,6 +57,13 @@ def entropy_projection_diag(
     """
     if lam.dim() < 1 or lam.shape[-1] < 1:
         raise ValueError(f"lam must have shape [..., d] with d >= 1, got {tuple(lam.shape)}")
+    if is_plain_eager(lam):
+        with torch.no_grad():
+            shift = entropy_shift(lam, min_entropy, equality)
+            active = torch.ones_like(shift, dtype=torch.bool) if equality else shift > 0
+        return entropy_projection_diag_fast(
+            lam, shift, active, lambda x: projected_log_std(x, min_entropy, equality).exp()
+        )
     return projected_log_std(lam, min_entropy, equality).exp()
 
 

@@ -24,8 +24,9 @@ import math
 import torch
 from torch import Tensor
 
+from ._fast import mixture_alpha_cap, softmax_projection_fast
 from ._ops import logaddexp
-from .validation import _can_inspect, as_bound
+from .validation import _can_inspect, as_bound, is_plain_eager
 
 
 def softmax_entropy(logits: Tensor) -> Tensor:
@@ -67,7 +68,8 @@ def softmax_mixture_weight(
     entropy = -(log_p.exp() * log_p).sum(-1)
     active = entropy < beta
     denom = torch.where(active, log_n - entropy, torch.ones_like(entropy))
-    alpha = torch.where(active, (log_n - beta) / denom, torch.ones_like(entropy)).clamp(0.0, 1.0)
+    alpha = torch.where(active, (log_n - beta) / denom, torch.ones_like(entropy))
+    alpha = torch.where(active, alpha.clamp(0.0, mixture_alpha_cap(log_p.dtype)), alpha)
     return alpha, active, entropy
 
 
@@ -99,6 +101,13 @@ def softmax_entropy_projection(logits: Tensor, min_entropy: float | Tensor) -> T
     if logits.dim() < 1 or logits.shape[-1] < 1:
         raise ValueError(f"logits must have shape [..., n] with n >= 1, got {tuple(logits.shape)}")
     _check_min_entropy(min_entropy, logits.shape[-1])
+    if is_plain_eager(logits):
+        return softmax_projection_fast(logits, as_bound(min_entropy, logits), _reference)
+    return _reference(logits, min_entropy)
+
+
+def _reference(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
+    """The projection as a plain autograd graph (used under transforms and for 2nd derivatives)."""
     log_p = torch.log_softmax(logits, dim=-1)
     alpha, active, _ = softmax_mixture_weight(log_p, min_entropy)
     return mix_with_uniform(log_p, alpha, active)

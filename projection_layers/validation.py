@@ -35,6 +35,17 @@ def _can_inspect(t: Tensor) -> bool:
     return not is_functorch_wrapped_tensor(t)
 
 
+def is_plain_eager(t: Tensor) -> bool:
+    """True outside ``torch.func`` transforms and ``torch.compile`` (where fused nodes may run)."""
+    if torch.compiler.is_compiling():
+        return False
+    try:
+        from torch._C._functorch import is_functorch_wrapped_tensor
+    except ImportError:  # pragma: no cover - older torch
+        return True
+    return not is_functorch_wrapped_tensor(t)
+
+
 def check_positive(name: str, value: float | Tensor) -> None:
     """Raise ``ValueError`` unless ``value > 0`` (every element for a tensor)."""
     if isinstance(value, Tensor):
