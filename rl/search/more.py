@@ -1,0 +1,345 @@
+r"""MORE (Abdolmaleki et al., 2015) with the KL bound of Eq. (2) and the entropy bound of Eq. (3).
+
+Each update fits a quadratic model :math:`\hat f` of the returns and solves the problem of Sec. 2
+for :math:`\hat f` in closed form (Sec. 4):
+
+.. math::
+    \pi(\theta) \propto q(\theta)^{\eta/(\eta+\omega)}
+    \exp\Big(\frac{\hat f(\theta)}{\eta+\omega}\Big).
+
+**Model.** The samples are whitened with q, :math:`z = A_q^{-1}(\theta-\mu_q)` (so
+:math:`q = \mathcal N(0, I)` in z), the returns standardized, :math:`y = (f-\bar f)/s_f`, and
+
+.. math::
+    \hat y(z) = z^TRz + r^Tz + r_0 = r_0 + \sum_i r_iz_i + \sum_{i\le j} c_{ij}z_iz_j
+
+is fitted by ridge regression, :math:`\min_c \frac1K\|\Phi c - y\|^2 + \lambda\|c_{1:}\|^2` (the
+intercept is not penalized). Each cross term :math:`z_iz_j, i<j` is one feature, counted once,
+so :math:`R_{ii} = c_{ii}` and :math:`R_{ij} = R_{ji} = c_{ij}/2`.
+
+**Dual.** KL and entropy differences are invariant under the affine map to z, so the update is
+solved in z. With :math:`R = U\mathrm{diag}(\rho)U^T`, :math:`\tilde r = U^Tr`,
+:math:`a_i = \eta - 2\rho_i` and :math:`s = \eta + \omega`, the maximizer of the Lagrangian
+:math:`\mathbb E_\pi[\hat y] + \eta(\epsilon - \mathrm{KL}(\pi\|q)) + \omega(\beta - \mathcal H(q)
++ \mathcal H(\pi))` is, in the eigenbasis,
+
+.. math::
+    \tilde\mu_i = \tilde r_i / a_i,\qquad \tilde\Sigma_{ii} = s / a_i,
+
+which is a Gaussian iff :math:`\eta > \eta_{\min} = \max(0, 2\rho_{\max})`; a non-concave model
+(R not negative definite) is handled, as in MORE, by that lower bound on :math:`\eta`, which
+makes :math:`F^{-1} = \eta I - 2R` positive definite. The dual
+:math:`g(\eta,\omega) = \mathbb E_\pi[\hat y] + \eta(\epsilon - \mathrm{KL}) + \omega(\beta -
+\mathcal H(q) + \mathcal H(\pi))` is convex with the analytic gradient
+:math:`\partial_\eta g = \epsilon - \mathrm{KL}(\pi\|q)`,
+:math:`\partial_\omega g = \beta - (\mathcal H(q) - \mathcal H(\pi))` (envelope theorem). For
+fixed :math:`\eta` its minimizer over :math:`\omega\ge0` is in closed form,
+
+.. math::
+    \eta + \omega^*(\eta) = \max\Big(\eta,\ \exp\big(\tfrac1d\big(\textstyle\sum_i\log a_i
+    - 2\beta\big)\big)\Big),
+
+the smallest s for which :math:`\mathcal H(q) - \mathcal H(\pi) = -\tfrac12\sum_i\log(s/a_i)
+\le \beta`. What remains is the convex one-dimensional dual :math:`\tilde g(\eta) =
+g(\eta, \omega^*(\eta))` with :math:`\tilde g'(\eta) = \epsilon - \mathrm{KL}`, so the KL along
+:math:`\omega^*(\eta)` decreases monotonically in :math:`\eta`; it is solved by Newton's method
+on :math:`\log\mathrm{KL} = \log\epsilon` in :math:`u = \log(\eta-\eta_{\min})`, safeguarded by
+bisection inside a bracket whose upper end always satisfies the KL bound (batched).
+
+**Guarantee.** The entropy bound holds by construction of :math:`\omega^*`. The KL target is
+:math:`\epsilon(1-\mathrm{tol})`, and an unconverged solve returns the feasible end of its
+bracket. Finally KL and entropy loss of the returned Gaussian are recomputed in the original
+coordinates; where either bound is exceeded (a numerical failure) the update falls back to the
+bracket's feasible end, and if that also fails, keeps q (``fallback`` is 1 or 2).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from rl.search import gaussian
+from rl.search.base import SearchDistribution, check_eps, standardize
+
+
+def quadratic_features(z: Tensor) -> Tensor:
+    r"""Features :math:`[1, z_1..z_d, z_iz_j\ (i\le j)]` of the quadratic model, ``[..., p]``.
+
+    ``p = 1 + d + d(d+1)/2``; the quadratic features follow ``torch.triu_indices(d, d)``.
+    """
+    d = z.shape[-1]
+    iu = torch.triu_indices(d, d)
+    quad = z[..., iu[0]] * z[..., iu[1]]
+    return torch.cat([torch.ones_like(z[..., :1]), z, quad], dim=-1)
+
+
+def fit_quadratic(z: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor, Tensor]:
+    r"""Ridge regression of :math:`y \approx z^TRz + r^Tz + r_0`, cross terms counted once.
+
+    Solves :math:`(\Phi^T\Phi/K + \lambda D)c = \Phi^Ty/K` with D the identity without its
+    intercept entry (batched, :func:`torch.linalg.solve`).
+
+    Args:
+        z: inputs ``[B, K, d]`` (whitened samples).
+        y: targets ``[B, K]``.
+        ridge: the penalty :math:`\lambda > 0`.
+
+    Returns:
+        ``(R [B, d, d] symmetric, r [B, d], r0 [B])``.
+    """
+    b, k, d = z.shape
+    phi = quadratic_features(z)
+    p = phi.shape[-1]
+    pen = torch.ones(p, dtype=z.dtype)
+    pen[0] = 0.0
+    gram = phi.mT @ phi / k + ridge * torch.diag(pen)
+    c = torch.linalg.solve(gram, (phi.mT @ y.unsqueeze(-1)).squeeze(-1) / k)
+    iu = torch.triu_indices(d, d)
+    upper = torch.zeros(b, d, d, dtype=z.dtype)
+    upper[:, iu[0], iu[1]] = c[:, 1 + d :]
+    return 0.5 * (upper + upper.mT), c[:, 1 : 1 + d], c[:, 0]
+
+
+def quadratic_model(
+    theta: Tensor, returns: Tensor, mean: Tensor, scale_tril: Tensor, ridge: float = 1e-6
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""MORE's model in the original coordinates and return units:
+    :math:`\hat f(\theta) = \theta^TR\theta + r^T\theta + r_0`.
+
+    Fitted as in :class:`MORE` (whitened with ``mean``/``scale_tril``, standardized returns,
+    ridge), then mapped back: with :math:`M = A^{-1}` and the standardization
+    :math:`f = \bar f + s_f y`, :math:`R = s_fM^TR_zM`, :math:`r = s_fM^Tr_z - 2R\mu`,
+    :math:`r_0 = \bar f + s_f(r_{0,z} - r_z^TM\mu) + \mu^TR\mu`.
+
+    Args:
+        theta: ``[B, K, d]``.
+        returns: ``[B, K]``.
+        mean: ``[B, d]`` (the whitening mean, q's).
+        scale_tril: ``[B, d, d]`` (q's Cholesky factor).
+        ridge: the ridge penalty (> 0).
+
+    Returns:
+        ``(R [B, d, d], r [B, d], r0 [B])``.
+    """
+    z = gaussian.whiten(theta, mean, scale_tril)
+    y, y_mean, y_scale = standardize(returns)
+    rz, lz, cz = fit_quadratic(z, y, ridge)
+    eye = torch.eye(mean.shape[-1], dtype=mean.dtype).expand_as(scale_tril)
+    m = torch.linalg.solve_triangular(scale_tril, eye, upper=False)
+    s = y_scale.squeeze(-1)
+    big_r = s[:, None, None] * (m.mT @ rz @ m)
+    mu = mean.unsqueeze(-1)
+    small_r = s[:, None] * (m.mT @ lz.unsqueeze(-1)).squeeze(-1) - 2.0 * (big_r @ mu).squeeze(-1)
+    m_mu = (m @ mu).squeeze(-1)
+    r0 = (
+        y_mean.squeeze(-1)
+        + s * (cz - (lz * m_mu).sum(-1))
+        + (mu.mT @ big_r @ mu).squeeze(-1).squeeze(-1)
+    )
+    return big_r, small_r, r0
+
+
+def more_dual(
+    eta: Tensor, omega: Tensor, R: Tensor, r: Tensor, r0: Tensor, eps: float, beta: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""The MORE dual :math:`g(\eta,\omega)` for a model in whitened coordinates (q = N(0, I)).
+
+    :math:`g = \mathbb E_\pi[z^TRz + r^Tz + r_0] + \eta(\epsilon - \mathrm{KL}(\pi\|q))
+    + \omega(\beta - \mathcal H(q) + \mathcal H(\pi))` at the Lagrangian maximizer
+    :math:`\pi_{\eta,\omega}`; its gradient is :math:`(\epsilon - \mathrm{KL}, \beta -
+    \mathcal H(q) + \mathcal H(\pi))`. Differentiable in ``eta`` and ``omega``.
+
+    Args:
+        eta: ``[B]``, with :math:`\eta I - 2R` positive definite.
+        omega: ``[B]``, ``>= 0``.
+        R: ``[B, d, d]`` symmetric.
+        r: ``[B, d]``.
+        r0: ``[B]``.
+        eps: the KL bound.
+        beta: the entropy bound.
+
+    Returns:
+        ``(g [B], kl [B], entropy_loss [B])`` of :math:`\pi_{\eta,\omega}`.
+    """
+    rho, u = torch.linalg.eigh(R)
+    rt = (u.mT @ r.unsqueeze(-1)).squeeze(-1)
+    a = eta.unsqueeze(-1) - 2.0 * rho
+    s = (eta + omega).unsqueeze(-1)
+    mu = rt / a
+    var = s / a
+    log_var = torch.log(s) - torch.log(a)
+    kl = 0.5 * (mu.square() + var - 1.0 - log_var).sum(-1)
+    loss = -0.5 * log_var.sum(-1)
+    expected = (rho * (var + mu.square())).sum(-1) + (rt * mu).sum(-1) + r0
+    return expected + eta * (eps - kl) + omega * (beta - loss), kl, loss
+
+
+class _Solution:
+    """MORE's Gaussian (eigenbasis of R, whitened coordinates) at ``eta = eta_min + exp(u)``."""
+
+    def __init__(self, u: Tensor, gap: Tensor, eta_min: Tensor, rt: Tensor, beta: float) -> None:
+        d = rt.shape[-1]
+        e = u.exp()
+        a = gap + e.unsqueeze(-1)
+        log_a = torch.log(a)
+        self.eta = eta_min + e
+        log_s_min = (log_a.sum(-1) - 2.0 * beta) / d
+        log_eta = torch.log(self.eta)
+        use_min = log_s_min > log_eta
+        log_s = torch.where(use_min, log_s_min, log_eta)
+        s = log_s.exp()
+        self.omega = torch.where(use_min, s - self.eta, torch.zeros_like(s))
+        self.mu = rt / a
+        self.log_var = log_s.unsqueeze(-1) - log_a
+        self.var = self.log_var.exp()
+        self.kl = 0.5 * (self.mu.square() + self.var - 1.0 - self.log_var).sum(-1)
+        ds = torch.where(use_min, s * (1.0 / a).sum(-1) / d, torch.ones_like(s))
+        dmu = -rt / a.square()
+        dvar = ds.unsqueeze(-1) / a - s.unsqueeze(-1) / a.square()
+        dkl_deta = (self.mu * dmu).sum(-1) + 0.5 * ((1.0 - 1.0 / self.var) * dvar).sum(-1)
+        self.dkl_du = dkl_deta * e
+
+
+class MORE(SearchDistribution):
+    r"""MORE with the KL bound :math:`\epsilon` (Eq. 2) and entropy bound :math:`\beta` (Eq. 3).
+
+    Note: the original MORE bounds the entropy from below by a schedule
+    :math:`\mathcal H(\pi)\ge\gamma`; here, as in Eq. (3) of the paper,
+    :math:`\mathcal H(q) - \mathcal H(\pi) \le \beta` relative to the current q. The model,
+    dual and the guarantee that neither bound is ever exceeded are described in the module
+    docstring.
+
+    Args:
+        mean: initial mean ``[d]`` or ``[B, d]``.
+        cov: initial covariance ``[d, d]`` or ``[B, d, d]``.
+        eps: the KL bound, ``(0, inf)``.
+        beta: the entropy-loss bound, ``[0, inf]`` (``inf``: no entropy bound).
+        seed: seed of the sampler.
+        ridge: ridge penalty :math:`\lambda` of the model fit (per sample, on whitened inputs and
+            standardized returns), ``(0, inf)``; default ``1e-6``.
+        max_iter: the most iterations of the dual solver.
+        tol: relative tolerance of the dual solver; the KL target is ``eps * (1 - tol)``.
+        dtype: dtype of the search math.
+
+    Diagnostics (besides ``kl``, ``entropy_loss``, ``objective``): ``eta``, ``omega`` (dual
+    variables, in the units of the returns), ``dual`` (g, in the units of the returns),
+    ``iterations``, ``fallback`` (0: none, 1: bracket end, 2: kept q) and ``concave`` (whether
+    the fitted model is concave).
+    """
+
+    def __init__(
+        self,
+        mean: Tensor,
+        cov: Tensor,
+        *,
+        eps: float = 0.1,
+        beta: float = 0.05,
+        seed: int | None = None,
+        ridge: float = 1e-6,
+        max_iter: int = 100,
+        tol: float = 1e-9,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        super().__init__(mean, cov, eps=eps, seed=seed, dtype=dtype)
+        beta = float(beta)
+        if not beta >= 0:
+            raise ValueError(f"beta must be in [0, inf], got {beta}")
+        if not (ridge > 0 and math.isfinite(ridge)):
+            raise ValueError(f"ridge must be in (0, inf), got {ridge}")
+        if max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+        if not 0 < tol < 0.5:
+            raise ValueError(f"tol must be in (0, 0.5), got {tol}")
+        check_eps(eps)
+        self.beta = beta
+        self.ridge = float(ridge)
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+
+    def _update(self, theta: Tensor, returns: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        q_mean, q_tril = self._mean, self._scale_tril
+        b, d = q_mean.shape
+        z = gaussian.whiten(theta, q_mean, q_tril)
+        y, y_mean, y_scale = standardize(returns)
+        big_r, small_r, r0 = fit_quadratic(z, y, self.ridge)
+        rho, vecs = torch.linalg.eigh(big_r)
+        rt = (vecs.mT @ small_r.unsqueeze(-1)).squeeze(-1)
+        slack = 100.0 * torch.finfo(self.dtype).eps
+        beta = self.beta - slack if math.isfinite(self.beta) else math.inf
+        beta = max(beta, 0.0)
+        eta_min = (2.0 * rho.amax(-1)).clamp_min(0.0)
+        gap = eta_min.unsqueeze(-1) - 2.0 * rho
+        size = 1.0 + rho.abs().amax(-1) + rt.norm(dim=-1)
+        lo = torch.log(1e-10 * size)
+        hi = torch.log(1e10 * size)
+        target = self.eps * (1.0 - self.tol)
+        log_target = math.log(target)
+
+        sol_lo = _Solution(lo, gap, eta_min, rt, beta)
+        done = sol_lo.kl <= target
+        converged = done.clone()
+        t = torch.where(done, lo, 0.5 * (lo + hi))
+        iters = torch.zeros(b, dtype=torch.long)
+        for _ in range(self.max_iter):
+            if bool(done.all()):
+                break
+            sol = _Solution(t, gap, eta_min, rt, beta)
+            ok_kl = (sol.kl - target).abs() <= 0.5 * self.tol * self.eps
+            converged = converged | (ok_kl & ~done)
+            done = done | ok_kl
+            active = ~done
+            iters = iters + active.long()
+            too_big = sol.kl > target
+            lo = torch.where(active & too_big, t, lo)
+            hi = torch.where(active & ~too_big, t, hi)
+            safe_kl = sol.kl.clamp_min(torch.finfo(self.dtype).tiny)
+            f = torch.log(safe_kl) - log_target
+            df = sol.dkl_du / safe_kl
+            newton = t - f / torch.where(df < 0, df, -torch.ones_like(df))
+            good = (df < 0) & (newton > lo) & (newton < hi) & torch.isfinite(newton)
+            t = torch.where(active, torch.where(good, newton, 0.5 * (lo + hi)), t)
+        t = torch.where(converged, t, hi)
+
+        def assemble(u: Tensor) -> tuple[Tensor, Tensor, Tensor, _Solution]:
+            sol = _Solution(u, gap, eta_min, rt, beta)
+            mean_z = (vecs @ sol.mu.unsqueeze(-1)).squeeze(-1)
+            cov_z = vecs @ torch.diag_embed(sol.var) @ vecs.mT
+            lz, info = torch.linalg.cholesky_ex(0.5 * (cov_z + cov_z.mT))
+            lz = torch.where((info == 0)[:, None, None], lz, torch.eye(d, dtype=self.dtype))
+            new_mean = q_mean + (q_tril @ mean_z.unsqueeze(-1)).squeeze(-1)
+            new_tril = q_tril @ lz
+            feasible = (
+                (info == 0)
+                & torch.isfinite(new_mean).all(-1)
+                & torch.isfinite(new_tril).all((-2, -1))
+                & (gaussian.kl(new_mean, new_tril, q_mean, q_tril) <= self.eps + slack)
+                & (gaussian.entropy(q_tril) - gaussian.entropy(new_tril) <= self.beta + slack)
+            )
+            return new_mean, new_tril, feasible, sol
+
+        new_mean, new_tril, feasible, sol = assemble(t)
+        fallback = torch.zeros(b, dtype=torch.long)
+        if not bool(feasible.all()):
+            hi_mean, hi_tril, hi_ok, hi_sol = assemble(hi)
+            use_hi = ~feasible & hi_ok
+            keep_q = ~feasible & ~hi_ok
+            new_mean = torch.where(use_hi[:, None], hi_mean, new_mean)
+            new_tril = torch.where(use_hi[:, None, None], hi_tril, new_tril)
+            new_mean = torch.where(keep_q[:, None], q_mean, new_mean)
+            new_tril = torch.where(keep_q[:, None, None], q_tril, new_tril)
+            fallback = use_hi.long() + 2 * keep_q.long()
+            t = torch.where(use_hi, hi, t)
+            sol = _Solution(t, gap, eta_min, rt, beta)
+        scale = y_scale.squeeze(-1)
+        g, _, _ = more_dual(sol.eta, sol.omega, big_r, small_r, r0, self.eps, self.beta)
+        info = {
+            "eta": sol.eta * scale,
+            "omega": sol.omega * scale,
+            "dual": y_mean.squeeze(-1) + scale * g,
+            "iterations": iters,
+            "fallback": fallback,
+            "concave": rho.amax(-1) < 0,
+        }
+        return new_mean, new_tril, info

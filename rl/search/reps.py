@@ -1,0 +1,240 @@
+r"""Episode-based REPS (Peters et al., 2010; Deisenroth et al., 2013, Sec. 2.4.3), Sec. 4.
+
+REPS bounds only the KL (Eq. 2). On the K samples :math:`\theta_i \sim q` with returns
+:math:`f_i`, the nonparametric solution puts the weights
+
+.. math::
+    p_i = \frac{\exp(f_i/\eta)}{\sum_j \exp(f_j/\eta)}
+
+on the samples, where the temperature :math:`\eta^* > 0` minimizes the dual
+
+.. math::
+    g(\eta) = \eta\epsilon + \eta\log\frac1K\sum_i \exp(f_i/\eta),\qquad
+    g'(\eta) = \epsilon - \mathrm{KL}(p_\eta\,\|\,u),\qquad
+    g''(\eta) = \mathrm{Var}_{p_\eta}(f)/\eta^3,
+
+with u the uniform distribution on the samples (the empirical q). So :math:`\eta^*` makes the
+nonparametric KL :math:`\sum_i p_i\log(Kp_i)` equal to :math:`\epsilon`; since that KL decreases
+monotonically in :math:`\eta`, we solve :math:`\log\mathrm{KL}(p_\eta\|u) = \log\epsilon` by
+Newton's method in :math:`t = \log\eta` inside a bracket, falling back to bisection whenever a
+Newton step leaves it (batched, each element with its own bracket). The dual is solved on returns
+mapped to ``[-1, 0]`` (:math:`(f - \max f)/(\max f - \min f)`; the weights only depend on
+:math:`f/\eta`), and :math:`\eta` is reported in the units of the returns.
+
+The next search distribution is the weighted maximum-likelihood Gaussian
+:math:`\mu = \sum_i p_i\theta_i`, :math:`\Sigma = \sum_i p_i(\theta_i-\mu)(\theta_i-\mu)^T`.
+This step is where REPS leaves the KL ball: the Gaussian KL(pi||q) is recorded in the
+diagnostics (``kl``) and is deliberately neither clipped nor corrected.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from rl.search.base import SearchDistribution
+
+_LOG_ETA_MIN = math.log(1e-8)
+_LOG_ETA_MAX = math.log(1e6)
+_COND_REG = 1e-10
+
+
+def reps_weights(returns: Tensor, eta: Tensor) -> Tensor:
+    r"""Sample weights :math:`p_i = \mathrm{softmax}(f/\eta)_i`.
+
+    Args:
+        returns: ``[B, K]``.
+        eta: temperatures ``[B]`` (> 0).
+
+    Returns:
+        ``[B, K]``, each row summing to one.
+    """
+    return torch.softmax(returns / eta.unsqueeze(-1), dim=-1)
+
+
+def sample_kl(weights: Tensor) -> Tensor:
+    r"""Nonparametric KL :math:`\sum_i p_i\log(Kp_i)` of the weights against uniform, ``[B]``."""
+    k = weights.shape[-1]
+    logp = torch.log(weights.clamp_min(torch.finfo(weights.dtype).tiny))
+    return (weights * (logp + math.log(k))).sum(-1)
+
+
+def reps_dual(returns: Tensor, eta: Tensor, eps: float) -> Tensor:
+    r"""The REPS dual :math:`g(\eta) = \eta\epsilon + \eta\log\frac1K\sum_i\exp(f_i/\eta)`, ``[B]``.
+
+    Computed stably as :math:`\eta\epsilon + \max f + \eta\log\frac1K\sum_i\exp((f_i-\max f)/\eta)`.
+    """
+    k = returns.shape[-1]
+    top = returns.amax(-1)
+    e = eta.unsqueeze(-1)
+    lme = torch.logsumexp((returns - top.unsqueeze(-1)) / e, dim=-1) - math.log(k)
+    return eta * eps + top + eta * lme
+
+
+def solve_reps_dual(
+    returns: Tensor, eps: float, max_iter: int = 100, tol: float = 1e-10
+) -> tuple[Tensor, Tensor]:
+    r"""Find :math:`\eta^*` with :math:`\mathrm{KL}(p_\eta\|u) = \epsilon` (the dual's minimizer).
+
+    Safeguarded Newton on :math:`\phi(t) = \log\mathrm{KL}(p_{e^t}\|u) - \log\epsilon`, with
+    :math:`\phi'(t) = -\mathrm{Var}_{p}(f/\eta)/\mathrm{KL}`. Where even the smallest temperature
+    of the bracket gives a KL below :math:`\epsilon` (e.g. all returns equal, or the largest
+    return shared by many samples), the bound cannot be active and that smallest temperature is
+    returned.
+
+    Args:
+        returns: ``[B, K]``.
+        eps: the KL bound.
+        max_iter: the most Newton/bisection iterations.
+        tol: relative tolerance on the KL, :math:`|\mathrm{KL}-\epsilon| \le tol\cdot\epsilon`.
+
+    Returns:
+        ``(eta [B], iterations [B])``; eta is in the units of the returns.
+    """
+    top = returns.amax(-1, keepdim=True)
+    spread = top - returns.amin(-1, keepdim=True)
+    scale = torch.where(spread > 0, spread, torch.ones_like(spread))
+    y = (returns - top) / scale
+    b = returns.shape[0]
+    log_eps = math.log(eps)
+
+    def phi(t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        a = y / t.exp().unsqueeze(-1)
+        logp = torch.log_softmax(a, dim=-1)
+        p = logp.exp()
+        kl = (p * (logp + math.log(y.shape[-1]))).sum(-1).clamp_min(0.0)
+        mean_a = (p * a).sum(-1, keepdim=True)
+        var = (p * (a - mean_a).square()).sum(-1)
+        safe_kl = kl.clamp_min(torch.finfo(kl.dtype).tiny)
+        return torch.log(safe_kl) - log_eps, -var / safe_kl, kl
+
+    lo = torch.full((b,), _LOG_ETA_MIN, dtype=y.dtype)
+    hi = torch.full((b,), _LOG_ETA_MAX, dtype=y.dtype)
+    _, _, kl_lo = phi(lo)
+    done = kl_lo <= eps
+    # Start from the small-step approximation KL ~ Var_u(y) / (2 eta^2).
+    guess = torch.log(y.std(-1, correction=0).clamp_min(1e-12) / math.sqrt(2 * eps))
+    t = torch.where(done, lo, guess.clamp(lo + 1e-3, hi - 1e-3))
+    iters = torch.zeros(b, dtype=torch.long)
+    for _ in range(max_iter):
+        if bool(done.all()):
+            break
+        f, df, kl = phi(t)
+        converged = (kl - eps).abs() <= tol * eps
+        done = done | converged
+        active = ~done
+        iters = iters + active.long()
+        lo = torch.where(active & (f > 0), t, lo)
+        hi = torch.where(active & (f < 0), t, hi)
+        newton = t - f / torch.where(df < 0, df, -torch.ones_like(df))
+        ok = (df < 0) & (newton > lo) & (newton < hi)
+        step = torch.where(ok, newton, 0.5 * (lo + hi))
+        t = torch.where(active, step, t)
+    return t.exp() * scale.squeeze(-1), iters
+
+
+class REPS(SearchDistribution):
+    r"""Episode-based REPS with a weighted maximum-likelihood Gaussian fit (Sec. 4).
+
+    Only the KL bound :math:`\epsilon` is used (REPS has no entropy bound). See the module
+    docstring for the dual and its solver.
+
+    Guard of the weighted fit. With 3 samples in 2-D the weighted scatter has rank at most 2 and
+    is often numerically singular, and as REPS shrinks the distribution step after step its
+    condition number compounds. The covariance is therefore regularized as
+
+    .. math::
+        \Sigma = S + \text{cov\_reg}\cdot\Sigma_q + \Big(\delta\,\frac{\operatorname{tr}(S +
+        \text{cov\_reg}\cdot\Sigma_q)}{d} + \big(\epsilon_{mach}\max(1, \|\mu\|_\infty)\big)^2
+        \Big) I,\qquad S = \sum_i p_i(\theta_i-\mu)(\theta_i-\mu)^T:
+
+    a jitter relative to q (``cov_reg``, default 1e-6, invariant to the scale of the problem),
+    an isotropic floor at :math:`\delta = 10^{-10}` of the mean variance, which bounds the
+    condition number of :math:`\Sigma` by about :math:`d/\delta` so that it stays numerically
+    positive definite, and a floor at the resolution of the float format around the mean (below
+    it samples are indistinguishable from the mean), so that a collapsed distribution never
+    underflows. Should the Cholesky factorization still fail, the isotropic term is multiplied by
+    10 (up to 12 times) for the failing elements. These terms only act once REPS has collapsed
+    the distribution; the KL violations of the weighted fit are recorded, not clipped.
+
+    Args:
+        mean: initial mean ``[d]`` or ``[B, d]``.
+        cov: initial covariance ``[d, d]`` or ``[B, d, d]``.
+        eps: the KL bound of Eq. (2), ``(0, inf)``.
+        seed: seed of the sampler.
+        cov_reg: relative jitter of the weighted fit (see above), ``[0, inf)``; default ``1e-6``.
+        unbiased: if True, divide the weighted scatter by :math:`1 - \sum_i p_i^2` (the unbiased
+            weighted estimate of Deisenroth et al., 2013) instead of using the maximum-likelihood
+            estimate (default, as in Sec. 4 of the paper).
+        max_iter: the most iterations of the dual solver.
+        tol: relative tolerance of the dual solver on the nonparametric KL.
+        dtype: dtype of the search math.
+
+    Diagnostics (besides ``kl``, ``entropy_loss``, ``objective``): ``eta`` (in the units of the
+    returns), ``dual`` (g(eta)), ``iterations``, ``sample_kl`` (the nonparametric KL, = eps when
+    the bound is active), ``ess`` (the effective sample size :math:`1/\sum_i p_i^2`),
+    ``cov_iso`` (the isotropic term added) and ``weights`` (``[B, K]``).
+    """
+
+    def __init__(
+        self,
+        mean: Tensor,
+        cov: Tensor,
+        *,
+        eps: float = 0.1,
+        seed: int | None = None,
+        cov_reg: float = 1e-6,
+        unbiased: bool = False,
+        max_iter: int = 100,
+        tol: float = 1e-10,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        super().__init__(mean, cov, eps=eps, seed=seed, dtype=dtype)
+        if not (cov_reg >= 0 and math.isfinite(cov_reg)):
+            raise ValueError(f"cov_reg must be in [0, inf), got {cov_reg}")
+        if max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+        if not 0 < tol < 1:
+            raise ValueError(f"tol must be in (0, 1), got {tol}")
+        self.cov_reg = float(cov_reg)
+        self.unbiased = bool(unbiased)
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+
+    def _update(self, theta: Tensor, returns: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+        eta, iters = solve_reps_dual(returns, self.eps, self.max_iter, self.tol)
+        w = reps_weights(returns, eta)
+        q_tril = self._scale_tril
+        d = self.dim
+        mean = (w.unsqueeze(-1) * theta).sum(-2)
+        diff = theta - mean.unsqueeze(-2)
+        scatter = (w.unsqueeze(-1) * diff).mT @ diff
+        if self.unbiased:
+            denom = (1.0 - w.square().sum(-1)).clamp_min(torch.finfo(w.dtype).eps)
+            scatter = scatter / denom[:, None, None]
+        cov = scatter + self.cov_reg * (q_tril @ q_tril.mT)
+        cov = 0.5 * (cov + cov.mT)
+        resolution = torch.finfo(self.dtype).eps * mean.abs().amax(-1).clamp_min(1.0)
+        iso = _COND_REG * torch.diagonal(cov, dim1=-2, dim2=-1).mean(-1) + resolution.square()
+        eye = torch.eye(d, dtype=self.dtype)
+        new_tril, info = torch.linalg.cholesky_ex(cov + iso[:, None, None] * eye)
+        for _ in range(12):
+            bad = info != 0
+            if not bool(bad.any()):
+                break
+            iso = torch.where(bad, 10.0 * iso, iso)
+            new_tril, info = torch.linalg.cholesky_ex(cov + iso[:, None, None] * eye)
+        if bool((info != 0).any()):
+            raise RuntimeError("REPS: weighted covariance not positive definite after jitter")
+        info_out = {
+            "eta": eta,
+            "dual": reps_dual(returns, eta, self.eps),
+            "iterations": iters,
+            "sample_kl": sample_kl(w),
+            "ess": 1.0 / w.square().sum(-1),
+            "cov_iso": iso,
+            "weights": w,
+        }
+        return mean, new_tril, info_out
