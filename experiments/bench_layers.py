@@ -8,7 +8,7 @@ For every layer, batch size and dimension this times one forward and backward pa
 * ``copy``: copying the input tensors once (the memory-traffic floor),
 
 with the same downstream loss (a fixed random linear functional of the outputs), interleaved and
-repeated, and prints the medians' ratios ``proj/plain`` and ``proj/copy``. Run:
+repeated, and prints the ratios ``proj/plain`` and ``proj/copy`` of the per-round minima. Run:
 
     python -m experiments.bench_layers            # full table (a few minutes on 2 cores)
     python -m experiments.bench_layers --quick    # batch 1e2 and 1e4 only
@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -126,7 +125,12 @@ def _copy(inputs: Tensors, n_grad: int) -> None:
 
 
 def time_case(case: Case, batch: int, d: int, repeats: int, seed: int = 0) -> dict[str, float]:
-    """Median seconds of proj / plain / copy for one configuration, measured interleaved."""
+    """Seconds per call of proj / plain / copy for one configuration.
+
+    The three are measured interleaved, ``repeats`` rounds of ~2 ms each, and the minimum over the
+    rounds is kept: on a shared machine other processes only ever add time, so the minimum is the
+    estimate of the intrinsic cost least disturbed by them (and the ratio of minima is stable).
+    """
     gen = torch.Generator().manual_seed(seed)
     inputs = tuple(t.detach() for t in case.make(batch, d, gen))
     n_grad = 1 if len(inputs) == 1 else 2
@@ -154,24 +158,24 @@ def time_case(case: Case, batch: int, d: int, repeats: int, seed: int = 0) -> di
             for _ in range(inner[k]):
                 fn()
             samples[k].append((time.perf_counter() - t0) / inner[k])
-    return {k: statistics.median(v) for k, v in samples.items()}
+    return {k: min(v) for k, v in samples.items()}
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--batches", type=int, nargs="+", default=[100, 1000, 10_000, 100_000])
     parser.add_argument("--dims", type=int, nargs="+", default=[1, 6, 17, 64])
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--cases", nargs="+", default=None, help="names of cases to run")
     parser.add_argument("--max-full-elements", type=int, default=20_000_000)
     parser.add_argument("--quick", action="store_true", help="batches 1e2 and 1e4, 5 repeats")
     args = parser.parse_args(argv)
     if args.quick:
-        args.batches, args.repeats = [100, 10_000], 5
+        args.batches, args.repeats = [100, 10_000], 9
     torch.set_num_threads(1)
     print(
         f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} thread, float32, CPU; median of {args.repeats}"
+        f"{torch.get_num_threads()} thread, float32, CPU; min of {args.repeats} interleaved rounds"
     )
     print(
         f"{'layer':<18}{'batch':>8}{'d':>5}{'proj ms':>10}{'plain ms':>10}{'copy ms':>10}"

@@ -1,0 +1,38 @@
+"""The README's set-up commands are the ones CI runs, and what they name exists."""
+
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+
+
+def _commands():
+    return re.findall(r"^    (python3 -m venv \.venv && .*)$", README, flags=re.M)
+
+
+def test_readme_opens_with_the_main_job_and_the_test_command():
+    main_job, tests = _commands()[:2]
+    assert "pip install torch==2.13.0 && pip install -e" in main_job
+    assert "python -m experiments configs/" in main_job
+    assert tests.endswith("python -m pytest -q")
+    config = re.search(r"python -m experiments (configs/\S+\.yaml)", main_job).group(1)
+    assert (ROOT / config).is_file(), config
+
+
+def test_ci_runs_the_readme_test_command_verbatim():
+    out = subprocess.run(
+        ["sed", "-n", r"s/^    \(python3 -m venv .venv && .*pytest.*\)$/\1/p", "README.md"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.splitlines()
+    assert out and out[0] == _commands()[1]
+    assert 'bash -c "$TEST_COMMAND"' in (ROOT / ".ci" / "run").read_text()
+
+
+def test_every_config_named_in_the_readme_exists():
+    for name in set(re.findall(r"configs/[\w/.-]+\.ya?ml", README)):
+        assert (ROOT / name).is_file(), name
