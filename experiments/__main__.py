@@ -7,6 +7,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from experiments.config import ConfigError, load_yaml
 from experiments.registry import EXPERIMENTS
@@ -76,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", metavar="DIR", help="output directory (default results/<config stem>)"
     )
     parser.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="run on this Ray cluster (e.g. 10.0.0.1:6379 or auto; one CPU per run) instead of "
+        "local workers; needs ray installed",
+    )
+    parser.add_argument(
         "--report-only",
         action="store_true",
         help="run nothing; write the report from the results already in the output directory",
@@ -111,6 +118,14 @@ def _list(configs_dir: Path) -> None:
         print(f"  {path.as_posix():32s} experiment: {name}")
 
 
+def _ray_backend(address: str | None) -> Any:
+    if address is None:
+        return None
+    from experiments.ray_backend import RayBackend
+
+    return RayBackend(address)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Runs the command line.
 
@@ -136,6 +151,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("a CONFIG.yaml is required (or --list)")
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
+    if args.ray_address is not None and args.workers != 1:
+        parser.error("give --workers or --ray-address, not both")
     logger = logging.getLogger("experiments")
     handler = _TqdmHandler(logging.INFO)
     handler.setFormatter(logging.Formatter("%(message)s"))
@@ -145,6 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.config,
             args.overrides,
             workers=args.workers,
+            backend=_ray_backend(args.ray_address),
             out=args.out,
             report_only=args.report_only,
             force=args.force,
