@@ -6,4 +6,5 @@ To add an experiment, append one line ``"<name>": "experiments.<module>",`` to t
 EXPERIMENTS: dict[str, str] = {
     "demo": "experiments.demo",
     "appendix_b": "experiments.appendix_b",
+    "fig1": "experiments.fig1",
 }
