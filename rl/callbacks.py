@@ -1,0 +1,259 @@
+r"""The per-iteration entropy-bound schedule and the entropy metrics, as SB3 callbacks.
+
+Two pieces:
+
+* :class:`LinearEntropySchedule`: :math:`\beta` falls linearly once per policy iteration from
+  ``start`` to ``end`` over the iterations of a ``learn`` call (Sec. 7: "a :math:`\beta` decreasing
+  linearly every iteration"). With :math:`K` iterations, iteration :math:`k = 0..K-1` uses
+
+  .. math:: \beta_k = \beta_{start} + (\beta_{end} - \beta_{start})\,\frac{k}{K - 1}
+
+  (:math:`\beta_0 = \beta_{start}`, :math:`\beta_{K-1} = \beta_{end}`; one iteration uses
+  :math:`\beta_{start}`). A continued ``learn(..., reset_num_timesteps=False)`` never jumps: it
+  starts from the bound in force, :math:`\beta_{last}`, and falls linearly to
+  :math:`\beta_{end}` over its own :math:`K'` iterations,
+  :math:`\beta_{k_0 + j} = \beta_{last} + (\beta_{end} - \beta_{last})\,\frac{j+1}{K'}`,
+  :math:`j = 0..K'-1` (so after a completed schedule the bound stays at :math:`\beta_{end}`).
+  ``learn`` with ``reset_num_timesteps=True`` restarts the schedule from :math:`\beta_{start}`.
+* :class:`EntropyMetricsCallback` logs, once per iteration, through SB3's logger (hence to
+  ``tensorboard_log``) and into :attr:`EntropyMetricsCallback.history`:
+
+  ==============================  ==============================================================
+  ``policy/min_entropy``          the bound :math:`\beta` in force for the rollout (projected
+                                  policies only)
+  ``policy/entropy``              mean entropy of the (projected) policy on the rollout's states
+  ``policy/entropy_min``          its minimum over those states (>= ``policy/min_entropy``)
+  ``policy/entropy_unprojected``  mean entropy before the projection
+  ``policy/active_fraction``      share of the rollout's states where the projection is active
+                                  (unprojected entropy below the bound)
+  ``policy/kl_old_new``           mean :math:`\mathrm{KL}(\pi_{old}\|\pi_{new})` of the last
+                                  update on the states of the rollout it was trained on, computed
+                                  the same way for PPO and TRPO
+  ==============================  ==============================================================
+
+  SB3 dumps its logs after the rollout and before ``train``, so, like SB3's own ``train/*``
+  values, ``policy/kl_old_new`` at iteration k describes the update made after rollout k-1.
+
+:class:`EntropyScheduleCallback` (a metrics callback that also sets the bound) changes
+:math:`\beta` in ``_on_rollout_start``, never at the end of a rollout: rollout and update must see
+the same distribution, or PPO's stored log-probabilities are wrong. :class:`rl.PPOInq` and
+:class:`rl.TRPOInq` add it to every ``learn`` call themselves.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import kl_divergence
+
+from rl.policies import default_entropy_start
+
+__all__ = ["EntropyMetricsCallback", "EntropyScheduleCallback", "LinearEntropySchedule"]
+
+
+@dataclass
+class LinearEntropySchedule:
+    r"""The bound :math:`\beta_k` of policy iteration k (see the module docstring for the rule).
+
+    The state (``iteration``, the anchor of the current linear piece, ``last_value``) is plain
+    data, so the schedule is pickled with the algorithm by SB3's ``save``.
+
+    Args:
+        start: :math:`\beta_{start}` in nats; ``None`` is resolved by the callback at the first
+            ``learn`` (:func:`rl.policies.default_entropy_start`).
+        end: :math:`\beta_{end}` in nats.
+    """
+
+    start: float | None
+    end: float
+    iteration: int = 0
+    anchor_iteration: int = 0
+    anchor_value: float | None = None
+    final_iteration: int = 0
+    last_value: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("start", "end"):
+            value = getattr(self, name)
+            if value is None and name == "start":
+                continue
+            if not isinstance(value, int | float) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite float, got {value!r}")
+            setattr(self, name, float(value))
+
+    def begin(self, n_iterations: int, restart: bool) -> None:
+        """Lay out the linear piece of a ``learn`` call of ``n_iterations`` iterations.
+
+        Args:
+            n_iterations: number of policy iterations of the call, >= 1.
+            restart: start again from ``start`` (a fresh ``learn``); otherwise continue from the
+                bound in force (``reset_num_timesteps=False``).
+        """
+        if n_iterations < 1:
+            raise ValueError(f"n_iterations must be >= 1, got {n_iterations}")
+        if self.start is None:
+            raise ValueError("start must be resolved to a float before the schedule begins")
+        if restart or self.last_value is None:
+            self.iteration = 0
+            self.anchor_iteration, self.anchor_value = 0, self.start
+            self.final_iteration = n_iterations - 1
+        else:
+            self.anchor_iteration, self.anchor_value = self.iteration - 1, self.last_value
+            self.final_iteration = self.iteration + n_iterations - 1
+
+    def value(self, iteration: int) -> float:
+        """:math:`\\beta` at ``iteration`` on the current linear piece (clamped at its ends)."""
+        v0 = self.start if self.anchor_value is None else self.anchor_value
+        span = self.final_iteration - self.anchor_iteration
+        if span <= 0:
+            return float(v0)
+        frac = min(max((iteration - self.anchor_iteration) / span, 0.0), 1.0)
+        return float(v0 + (self.end - v0) * frac)
+
+    def step(self) -> float:
+        """The bound of the next iteration; advances the iteration counter."""
+        value = self.value(self.iteration)
+        self.iteration += 1
+        self.last_value = value
+        return value
+
+
+def _rollout_observations(model: Any) -> th.Tensor:
+    buf = model.rollout_buffer
+    obs = buf.observations
+    if isinstance(obs, dict):
+        raise ValueError("dict observations are not supported by the entropy metrics")
+    return th.as_tensor(obs.reshape(-1, *buf.obs_shape), device=model.device)
+
+
+class EntropyMetricsCallback(BaseCallback):
+    """Per-iteration entropy metrics for any SB3 on-policy actor-critic (see module docstring).
+
+    Works with plain ``PPO``/``TRPO`` policies too (then only ``entropy``, ``kl_old_new`` and the
+    returns are filled). Each entry of :attr:`history` is a dict with ``iteration``,
+    ``timesteps``, ``min_entropy``, ``entropy``, ``entropy_min``, ``entropy_unprojected``,
+    ``active_fraction``, ``return_mean`` (mean return of the episodes that ended during the
+    rollout, ``None`` if none did), ``n_episodes`` and ``kl_old_new`` (of the update that followed
+    the rollout; ``None`` until computed); missing values are ``None``.
+
+    Args:
+        history: list to append to (e.g. one owned by the algorithm); a new one if ``None``.
+        verbose: SB3 verbosity.
+    """
+
+    def __init__(self, history: list[dict[str, Any]] | None = None, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.history: list[dict[str, Any]] = [] if history is None else history
+        self._old_obs: th.Tensor | None = None
+        self._old_dist: Any = None
+        self._returns: list[float] = []
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", ()):
+            episode = info.get("episode")
+            if episode is not None:
+                self._returns.append(float(episode["r"]))
+        return True
+
+    def _finish_kl(self) -> None:
+        """KL(old || new) of the update since the last rollout, on that rollout's states."""
+        if self._old_dist is None:
+            return
+        with th.no_grad():
+            new_dist = self.model.policy.get_distribution(self._old_obs)
+            kl = float(kl_divergence(self._old_dist, new_dist).mean())
+        self.logger.record("policy/kl_old_new", kl)
+        if self.history:
+            self.history[-1]["kl_old_new"] = kl
+        self._old_obs, self._old_dist = None, None
+
+    def _on_rollout_start(self) -> None:
+        self._finish_kl()
+        self._returns = []
+
+    def _on_rollout_end(self) -> None:
+        policy = self.model.policy
+        obs = _rollout_observations(self.model)
+        with th.no_grad():
+            self._old_dist = copy.copy(policy.get_distribution(obs))
+            self._old_obs = obs
+            if hasattr(policy, "entropy_stats"):
+                stats = policy.entropy_stats(obs)
+                entropy, raw = stats["entropy"], stats["entropy_unprojected"]
+                active = float(stats["active"].float().mean())
+                bound: float | None = float(policy.min_entropy)
+            else:
+                entropy = self._old_dist.entropy()
+                raw, active, bound = entropy, None, None
+        entry = {
+            "iteration": len(self.history),
+            "timesteps": int(self.model.num_timesteps),
+            "min_entropy": bound,
+            "entropy": float(entropy.mean()),
+            "entropy_min": float(entropy.min()),
+            "entropy_unprojected": float(raw.mean()),
+            "active_fraction": active,
+            "return_mean": float(np.mean(self._returns)) if self._returns else None,
+            "n_episodes": len(self._returns),
+            "kl_old_new": None,
+        }
+        self.history.append(entry)
+        for key in ("min_entropy", "entropy", "entropy_min", "entropy_unprojected"):
+            if entry[key] is not None:
+                self.logger.record(f"policy/{key}", entry[key])
+        if active is not None:
+            self.logger.record("policy/active_fraction", active)
+
+    def _on_training_end(self) -> None:
+        self._finish_kl()
+
+
+class EntropyScheduleCallback(EntropyMetricsCallback):
+    """Sets ``model.policy.min_entropy`` from a :class:`LinearEntropySchedule` per rollout start.
+
+    Usable with any algorithm whose policy is a :class:`rl.policies.ProjectedActorCriticPolicy`
+    (``PPO(ProjectedActorCriticPolicy, env).learn(n, callback=EntropyScheduleCallback(s))``);
+    :class:`rl.PPOInq` / :class:`rl.TRPOInq` add one per ``learn`` and keep the schedule
+    (and the history) on the model, so both survive ``save``/``load``.
+
+    Args:
+        schedule: the schedule; ``start=None`` is resolved at the first ``learn`` by
+            :func:`rl.policies.default_entropy_start` (``Box``: the current Gaussian's entropy;
+            ``Discrete(n)``: ``0.99 log n``).
+        history: see :class:`EntropyMetricsCallback`.
+        verbose: SB3 verbosity.
+    """
+
+    def __init__(
+        self,
+        schedule: LinearEntropySchedule,
+        history: list[dict[str, Any]] | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(history, verbose)
+        self.schedule = schedule
+
+    def _on_training_start(self) -> None:
+        policy = self.model.policy
+        if not hasattr(policy, "entropy_stats"):
+            raise ValueError(
+                "EntropyScheduleCallback needs a ProjectedActorCriticPolicy, got "
+                f"{type(policy).__name__}"
+            )
+        if self.schedule.start is None:
+            log_std = getattr(policy, "log_std", None)
+            self.schedule.start = default_entropy_start(policy.action_space, log_std)
+        per_iteration = self.model.n_steps * self.model.n_envs
+        remaining = int(self.locals["total_timesteps"]) - int(self.model.num_timesteps)
+        n_iterations = max(1, math.ceil(remaining / per_iteration))
+        self.schedule.begin(n_iterations, restart=self.model.num_timesteps == 0)
+
+    def _on_rollout_start(self) -> None:
+        super()._on_rollout_start()  # KL of the last update under the bound it was trained with
+        self.model.policy.min_entropy = self.schedule.step()

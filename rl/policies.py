@@ -1,0 +1,308 @@
+r"""Stable-Baselines3 actor-critic policies with a hard entropy bound (Sec. 6, Eq. 7).
+
+:class:`ProjectedActorCriticPolicy` is SB3's ``ActorCriticPolicy`` whose action distribution goes
+through an entropy projection of :mod:`projection_layers`, so that every distribution the policy
+produces satisfies
+
+.. math:: \mathcal H(\pi(\cdot|s)) \ge \beta \quad \text{for all } s \qquad (7)
+
+* ``Box`` actions: ``N(f(s), diag(sigma^2))`` with a state-independent log-std
+  :math:`\lambda` (SB3's ``log_std`` parameter). The std is
+  :math:`\sigma_i = \exp(\max(\lambda_i, \lambda_i - h(\lambda, \beta)/d))` (Prop. 2, Eq. 5), so
+  the entropy of the whole d-dimensional action distribution is at least :math:`\beta`. As
+  :math:`\lambda` does not depend on s the projection is the same for every state; it is computed
+  once per call, through :class:`projection_layers.GaussianEntropyProjection`.
+* ``Discrete`` actions: the logits go through :class:`projection_layers.SoftmaxEntropyProjection`
+  (Sec. 6), one bound check per state: where :math:`\mathcal H(\mathrm{softmax}(f(s))) < \beta`
+  the distribution is mixed with the uniform one,
+  :math:`\alpha r + (1-\alpha)/n`, :math:`\alpha = (\log n - \beta)/(\log n - \mathcal H(r))`.
+
+Rollouts (``forward``), PPO's ``evaluate_actions`` and TRPO's ``get_distribution`` all pass through
+:meth:`ProjectedActorCriticPolicy._get_action_dist_from_latent`, so collection and both updates see
+the projected distribution; TRPO's Fisher-vector products differentiate twice through it. Each call
+builds a fresh ``torch.distributions`` object (TRPO keeps a shallow copy of the old one).
+
+The bound :math:`\beta` is a float64 buffer of the projection module (saved, loaded and moved with
+the policy, not a parameter), exposed as the float property
+:attr:`ProjectedActorCriticPolicy.min_entropy`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import (
+    CategoricalDistribution,
+    DiagGaussianDistribution,
+    Distribution,
+)
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.type_aliases import PyTorchObs
+from torch.distributions import Normal
+
+from projection_layers import GaussianEntropyProjection, SoftmaxEntropyProjection
+from projection_layers.functional import LOG_2PI_E, softmax_entropy
+
+__all__ = [
+    "ProjectedActorCriticPolicy",
+    "ProjectedDiagGaussianDistribution",
+    "default_entropy_end",
+    "default_entropy_start",
+    "gaussian_entropy_from_log_std",
+]
+
+
+def gaussian_entropy_from_log_std(log_std: th.Tensor) -> th.Tensor:
+    r""":math:`\mathcal H = \tfrac d2 \log(2\pi e) + \sum_i \log\sigma_i` of a diagonal Gaussian.
+
+    Args:
+        log_std: log standard deviations ``[..., d]``.
+
+    Returns:
+        The entropy ``[...]``.
+    """
+    return 0.5 * log_std.shape[-1] * LOG_2PI_E + log_std.sum(-1)
+
+
+def default_entropy_end(action_space: spaces.Space, log_std_init: float = 0.0) -> float:
+    r"""The default final (and, for the policy alone, constant) entropy bound.
+
+    * ``Discrete(n)``: 0.0, i.e. no constraint (every soft-max distribution has entropy >= 0);
+      a schedule that ends there releases the constraint at its last iteration.
+    * ``Box`` with d dimensions: the entropy of a Gaussian whose std is a tenth of the initial one
+      in every dimension, :math:`\tfrac d2\log(2\pi e) + d\,(\text{log\_std\_init} - \log 10)`
+      (``-2.09`` for ``d = 1`` and ``log_std_init = 0``).
+
+    Args:
+        action_space: a ``Discrete`` or ``Box`` space.
+        log_std_init: the policy's initial log-std (``Box`` only).
+
+    Returns:
+        The bound, in nats.
+    """
+    if isinstance(action_space, spaces.Discrete):
+        return 0.0
+    if isinstance(action_space, spaces.Box):
+        d = int(math.prod(action_space.shape))
+        return 0.5 * d * LOG_2PI_E + d * (float(log_std_init) - math.log(10.0))
+    raise ValueError(f"action_space must be Discrete or Box, got {type(action_space).__name__}")
+
+
+def default_entropy_start(action_space: spaces.Space, log_std: th.Tensor | None = None) -> float:
+    r"""The default first bound of a schedule: (about) the entropy of the initial policy.
+
+    * ``Discrete(n)``: :math:`0.99 \log n`. The initial soft-max policy is uniform up to the
+      0.01-gain initialisation of SB3's action layer, so its entropy is :math:`\log n` to float
+      precision; the bound sits 1% below it because at exactly :math:`\log n` the projected
+      policy is uniform for every parameter value and its gradient vanishes (TRPO then divides
+      by zero).
+    * ``Box``: the entropy of the Gaussian with log-std ``log_std`` (the policy's current, i.e.
+      initial, log-std), :math:`\tfrac d2\log(2\pi e) + \sum_i \log\sigma_i`.
+
+    Args:
+        action_space: a ``Discrete`` or ``Box`` space.
+        log_std: the policy's log-std parameter (``Box`` only).
+
+    Returns:
+        The bound, in nats.
+    """
+    if isinstance(action_space, spaces.Discrete):
+        return 0.99 * math.log(int(action_space.n))
+    if isinstance(action_space, spaces.Box):
+        if log_std is None:
+            raise ValueError("log_std is required for Box action spaces")
+        return float(gaussian_entropy_from_log_std(log_std.detach()))
+    raise ValueError(f"action_space must be Discrete or Box, got {type(action_space).__name__}")
+
+
+class ProjectedDiagGaussianDistribution(DiagGaussianDistribution):
+    """SB3's diagonal Gaussian, parameterised by the (projected) std instead of the log-std.
+
+    Args:
+        action_dim: dimension of the action space.
+    """
+
+    def proba_distribution(  # type: ignore[override]
+        self, mean_actions: th.Tensor, std: th.Tensor
+    ) -> ProjectedDiagGaussianDistribution:
+        """Build a fresh ``Normal(mean_actions, std)`` (``std [d]`` broadcasts over states).
+
+        Args:
+            mean_actions: means ``[batch, d]``.
+            std: projected standard deviations ``[d]`` or ``[batch, d]``.
+
+        Returns:
+            ``self``, holding the new ``torch.distributions.Normal``.
+        """
+        self.distribution = Normal(mean_actions, std.expand_as(mean_actions))
+        return self
+
+    def actions_from_params(  # type: ignore[override]
+        self, mean_actions: th.Tensor, std: th.Tensor, deterministic: bool = False
+    ) -> th.Tensor:
+        self.proba_distribution(mean_actions, std)
+        return self.get_actions(deterministic=deterministic)
+
+    def log_prob_from_params(  # type: ignore[override]
+        self, mean_actions: th.Tensor, std: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        actions = self.actions_from_params(mean_actions, std)
+        return actions, self.log_prob(actions)
+
+
+class ProjectedActorCriticPolicy(ActorCriticPolicy):
+    r"""``ActorCriticPolicy`` whose distributions satisfy :math:`\mathcal H \ge \beta` (Eq. 7).
+
+    Takes every argument of SB3's ``ActorCriticPolicy`` plus ``min_entropy``. Used alone
+    (``PPO(ProjectedActorCriticPolicy, env)``) the bound stays constant; :class:`rl.PPOInq` /
+    :class:`rl.TRPOInq` (or :class:`rl.callbacks.EntropyScheduleCallback`) lower it every
+    iteration.
+
+    Args:
+        observation_space: observation space.
+        action_space: ``Discrete`` or ``Box`` (other action spaces raise ``ValueError``).
+        lr_schedule: learning-rate schedule.
+        min_entropy: the bound :math:`\beta` in nats (entropy of the whole action distribution);
+            ``None`` uses :func:`default_entropy_end`. For ``Discrete(n)`` it must be
+            :math:`\le \log n`.
+        **kwargs: keyword arguments of ``ActorCriticPolicy`` (``net_arch``, ``activation_fn``,
+            ``ortho_init``, ``log_std_init``, ...); ``use_sde=True`` (and hence
+            ``squash_output=True``) is rejected.
+
+    Raises:
+        ValueError: for ``use_sde=True``, an unsupported action space, or a bound out of range.
+    """
+
+    action_projection: GaussianEntropyProjection | SoftmaxEntropyProjection
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Any,
+        *,
+        min_entropy: float | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if kwargs.get("use_sde", False):
+            raise ValueError(
+                "use_sde=True is not supported by ProjectedActorCriticPolicy: gSDE uses a "
+                "state-dependent noise distribution that the entropy projection does not cover; "
+                "use use_sde=False"
+            )
+        if not isinstance(action_space, spaces.Discrete | spaces.Box):
+            raise ValueError(
+                "action_space must be Discrete or Box for ProjectedActorCriticPolicy, got "
+                f"{type(action_space).__name__}"
+            )
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+        if min_entropy is None:
+            min_entropy = default_entropy_end(action_space, self.log_std_init)
+        self._check_min_entropy(min_entropy)
+        if isinstance(action_space, spaces.Box):
+            # same network and log_std parameter as SB3 builds; only the std is projected
+            self.action_dist = ProjectedDiagGaussianDistribution(self.action_dist.action_dim)
+            self.action_projection = GaussianEntropyProjection(float(min_entropy))
+        else:
+            self.action_projection = SoftmaxEntropyProjection(float(min_entropy))
+        self.action_projection.to(self.device)
+
+    @property
+    def is_discrete(self) -> bool:
+        """Whether the actions are ``Discrete`` (soft-max projection) rather than ``Box``."""
+        return isinstance(self.action_dist, CategoricalDistribution)
+
+    def _check_min_entropy(self, value: Any) -> None:
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"min_entropy must be a float, got {value!r}") from None
+        if not math.isfinite(value):
+            raise ValueError(f"min_entropy must be finite, got {value}")
+        if isinstance(self.action_space, spaces.Discrete):
+            log_n = math.log(int(self.action_space.n))
+            if value > log_n:
+                raise ValueError(
+                    f"min_entropy must be <= log(n) = {log_n:.6g} for "
+                    f"Discrete({self.action_space.n}) (allowed range (-inf, log n]), got {value}"
+                )
+
+    @property
+    def min_entropy(self) -> float:
+        r"""The bound :math:`\beta` in force (nats), stored in a float64 buffer."""
+        return float(self.action_projection._min_entropy)
+
+    @min_entropy.setter
+    def min_entropy(self, value: float) -> None:
+        self._check_min_entropy(value)
+        self.action_projection.min_entropy = float(value)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["min_entropy"] = self.min_entropy
+        return data
+
+    def _get_action_dist_from_latent(self, latent_pi: th.Tensor) -> Distribution:
+        r"""Projected action distribution for the actor's latent code.
+
+        Where the bound already holds in every state of the batch both projections are the
+        identity (Prop. 2: :math:`h \ge 0`; Sec. 6: :math:`\mathcal H(r) \ge \beta`), so the
+        layer is skipped; the shortcut gives the same values and (first and second) derivatives,
+        since the layers select the unprojected branch there (checked in ``tests``).
+
+        Args:
+            latent_pi: latent code of the actor ``[batch, latent_dim]``.
+
+        Returns:
+            SB3 distribution holding a fresh ``Categorical`` (logits = projected log-probs) or
+            ``Normal`` (projected std).
+        """
+        out = self.action_net(latent_pi)
+        beta = float(self.action_projection._min_entropy)
+        if isinstance(self.action_dist, CategoricalDistribution):
+            logits = out
+            if beta > 0.0:  # every soft-max distribution has entropy >= 0
+                log_p = th.log_softmax(out.detach(), dim=-1)
+                if -float(th.linalg.vecdot(log_p.exp(), log_p).max()) < beta:
+                    logits = self.action_projection(out, min_entropy=beta)
+            return self.action_dist.proba_distribution(action_logits=logits)
+        log_std = self.log_std
+        raw_entropy = 0.5 * log_std.shape[-1] * LOG_2PI_E + float(log_std.detach().sum())
+        if raw_entropy >= beta:
+            std = log_std.exp()
+        else:
+            std = self.action_projection(log_std, min_entropy=beta)
+        return self.action_dist.proba_distribution(out, std)
+
+    def entropy_stats(self, obs: PyTorchObs) -> dict[str, th.Tensor]:
+        """Per-state entropies before and after the projection (no gradient).
+
+        Args:
+            obs: a batch of observations (already a tensor on the policy's device).
+
+        Returns:
+            ``entropy`` (projected), ``entropy_unprojected`` and ``active`` (bool: the projection
+            changed the distribution, i.e. the unprojected entropy is below the bound), each
+            ``[batch]``.
+        """
+        with th.no_grad():
+            features = self.extract_features(obs)
+            if not self.share_features_extractor:
+                features = features[0]
+            latent_pi = self.mlp_extractor.forward_actor(features)
+            beta = self.min_entropy
+            if isinstance(self.action_dist, CategoricalDistribution):
+                logits = self.action_net(latent_pi)
+                raw = softmax_entropy(logits)
+                log_p = self.action_projection(logits)
+                projected = -(log_p.exp() * log_p).sum(-1)
+            else:
+                batch = latent_pi.shape[0]
+                raw = gaussian_entropy_from_log_std(self.log_std.double()).expand(batch)
+                std = self.action_projection(self.log_std)
+                projected = gaussian_entropy_from_log_std(std.log()).expand(batch)
+            # compared in float64, as in _get_action_dist_from_latent
+            return {"entropy": projected, "entropy_unprojected": raw, "active": raw.double() < beta}

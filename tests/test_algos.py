@@ -1,0 +1,273 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from sb3_contrib import TRPO
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+import rl
+import rl.envs  # noqa: F401  (registers BitFlip-v0)
+from rl.algos import PPOInq, TRPOInq
+from rl.callbacks import EntropyMetricsCallback, EntropyScheduleCallback, LinearEntropySchedule
+from rl.policies import ProjectedActorCriticPolicy
+
+torch.set_num_threads(1)
+
+TOL = 1e-5  # float32 rounding of an entropy of order 1
+
+
+def rollout_obs(model):
+    buf = model.rollout_buffer
+    return torch.as_tensor(buf.observations.reshape(-1, *buf.obs_shape))
+
+
+class BoundChecker(BaseCallback):
+    """After every rollout: the policy's entropy on the rollout's states is >= the bound."""
+
+    def __init__(self):
+        super().__init__()
+        self.bounds, self.active, self.min_gap = [], [], []
+
+    def _on_step(self):
+        return True
+
+    def _on_rollout_end(self):
+        policy = self.model.policy
+        obs = rollout_obs(self.model)
+        with torch.no_grad():
+            entropy = policy.get_distribution(obs).entropy()
+        self.bounds.append(policy.min_entropy)
+        self.min_gap.append(entropy.min().item() - policy.min_entropy)
+        self.active.append(policy.entropy_stats(obs)["active"].float().mean().item())
+
+
+# (env, schedule) chosen so that the projection is active in some iteration
+CASES = {
+    "CartPole-v1": {"entropy_start": 0.69, "entropy_end": 0.68, "learning_rate": 3e-3},
+    "Pendulum-v1": {"entropy_start": 1.9, "entropy_end": 1.6},  # above the initial 1.419
+    "BitFlip-v0": {"entropy_start": 1.385, "entropy_end": 1.375, "learning_rate": 3e-3},
+}
+
+
+def small(algo_cls, env_id, **kwargs):
+    if issubclass(algo_cls, PPO):
+        kwargs.setdefault("batch_size", 64)
+        kwargs.setdefault("n_epochs", 4)
+    else:
+        kwargs.setdefault("n_critic_updates", 3)
+    kwargs.setdefault("n_steps", 256)
+    return algo_cls("MlpPolicy", env_id, seed=0, device="cpu", **kwargs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo_cls", [PPOInq, TRPOInq])
+@pytest.mark.parametrize("env_id", list(CASES))
+def test_trains_and_bound_holds_after_every_iteration(algo_cls, env_id):
+    kwargs = dict(CASES[env_id])
+    if algo_cls is TRPOInq:
+        kwargs.pop("learning_rate", None)
+    model = small(algo_cls, env_id, **kwargs)
+    checker = BoundChecker()
+    model.learn(1024, callback=checker)
+    k = 4
+    expected = np.linspace(kwargs["entropy_start"], kwargs["entropy_end"], k)
+    np.testing.assert_allclose(checker.bounds, expected, rtol=0, atol=1e-12)
+    assert min(checker.min_gap) >= -TOL
+    assert max(checker.active) > 0.0, "the projection never engaged: the test would be vacuous"
+    assert model.policy.min_entropy == pytest.approx(kwargs["entropy_end"])
+    hist = model.entropy_history
+    assert len(hist) == k
+    np.testing.assert_allclose([h["min_entropy"] for h in hist], expected, atol=1e-12)
+    np.testing.assert_allclose([h["active_fraction"] for h in hist], checker.active, atol=1e-6)
+    assert all(h["entropy_min"] >= h["min_entropy"] - TOL for h in hist)
+    assert all(h["kl_old_new"] is not None and h["kl_old_new"] >= 0 for h in hist)
+
+
+class _CheckLogProbs:
+    """Mixin: at the start of train(), the stored log-probs equal the policy's (same bound)."""
+
+    max_err: list
+
+    def train(self):
+        buf = self.rollout_buffer
+        obs = rollout_obs(self)
+        actions = torch.as_tensor(buf.actions.reshape(-1, *buf.actions.shape[2:]))
+        if isinstance(self.action_space, spaces.Discrete):
+            actions = actions.long().flatten()
+        stored = torch.as_tensor(buf.log_probs.reshape(-1))
+        with torch.no_grad():
+            _, log_prob, _ = self.policy.evaluate_actions(obs, actions)
+            self.max_err.append((log_prob - stored).abs().max().item())
+            # control: the same check with another bound does see the difference
+            bound = self.policy.min_entropy
+            self.policy.min_entropy = 0.693
+            _, other, _ = self.policy.evaluate_actions(obs, actions)
+            self.control_err.append((other - stored).abs().max().item())
+            self.policy.min_entropy = bound
+        return super().train()
+
+
+class PPOChecked(_CheckLogProbs, PPOInq):
+    pass
+
+
+class TRPOChecked(_CheckLogProbs, TRPOInq):
+    pass
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cls", [PPOChecked, TRPOChecked])
+def test_bound_set_at_rollout_start_logprobs_match_at_train_time(cls):
+    kwargs = {"entropy_start": 0.6, "entropy_end": 0.2}
+    if cls is PPOChecked:
+        kwargs["learning_rate"] = 3e-3
+    model = small(cls, "CartPole-v1", **kwargs)
+    model.max_err, model.control_err = [], []
+    model.learn(768)
+    assert len(model.max_err) == 3
+    assert max(model.max_err) < 1e-5
+    assert max(model.control_err) > 1e-3  # a bound changed after the rollout would be caught
+
+
+@pytest.mark.slow
+def test_save_load_and_continued_learn_keep_the_schedule(tmp_path):
+    class StopAtThirdIteration(BaseCallback):
+        def _on_step(self):
+            return self.model.num_timesteps <= 512
+
+    model = small(PPOInq, "BitFlip-v0", entropy_start=1.3, entropy_end=0.1)
+    model.learn(1024, callback=StopAtThirdIteration())  # planned: 4 iterations
+    plan = np.linspace(1.3, 0.1, 4)
+    assert model.entropy_schedule.iteration == 3  # the third rollout started, then stopped
+    assert model.policy.min_entropy == pytest.approx(plan[2])
+    model.save(tmp_path / "m.zip")
+    loaded = PPOInq.load(tmp_path / "m.zip", env=model.get_env())
+    assert loaded.policy.min_entropy == pytest.approx(plan[2])
+    assert loaded.entropy_schedule == model.entropy_schedule
+    for (k, a), (_, b) in zip(
+        model.policy.state_dict().items(), loaded.policy.state_dict().items(), strict=True
+    ):
+        torch.testing.assert_close(a, b, msg=k)
+    assert [h["min_entropy"] for h in loaded.entropy_history] == pytest.approx(plan[:2])
+    loaded.learn(512, reset_num_timesteps=False)  # 2 more iterations: from plan[2] to the end
+    bounds = [h["min_entropy"] for h in loaded.entropy_history]
+    last = plan[2]
+    assert bounds == pytest.approx([*plan[:2], last + (0.1 - last) / 2, 0.1])
+    assert loaded.num_timesteps == 513 + 512  # the stopped rollout counted one step
+    loaded.learn(512)  # reset_num_timesteps=True restarts the schedule
+    assert [h["min_entropy"] for h in loaded.entropy_history[-2:]] == pytest.approx([1.3, 0.1])
+
+
+@pytest.mark.slow
+def test_tensorboard_metrics(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    model = small(
+        TRPOInq, "CartPole-v1", entropy_start=0.69, entropy_end=0.6, tensorboard_log=tmp_path
+    )
+    model.learn(768)
+    (run_dir,) = list(tmp_path.iterdir())
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for tag in (
+        "policy/min_entropy",
+        "policy/entropy",
+        "policy/entropy_min",
+        "policy/entropy_unprojected",
+        "policy/active_fraction",
+        "policy/kl_old_new",
+    ):
+        assert tag in tags, tag
+    bounds = [e.value for e in acc.Scalars("policy/min_entropy")]
+    np.testing.assert_allclose(bounds, [0.69, 0.645, 0.6], atol=1e-6)
+    # KL(old || new) of TRPO's accepted steps: positive and of the order of its target_kl 0.01
+    kls = [e.value for e in acc.Scalars("policy/kl_old_new")]
+    assert all(0 < kl < 0.05 for kl in kls)
+
+
+@pytest.mark.slow
+def test_plain_algorithms_with_the_projected_policy():
+    ppo = PPO(
+        ProjectedActorCriticPolicy,
+        "CartPole-v1",
+        n_steps=256,
+        batch_size=64,
+        n_epochs=2,
+        seed=0,
+        policy_kwargs={"min_entropy": 0.5},
+    )
+    ppo.learn(512)
+    assert ppo.policy.min_entropy == 0.5  # constant without the callback
+    cb = EntropyScheduleCallback(LinearEntropySchedule(start=0.6, end=0.2))
+    trpo = TRPO(ProjectedActorCriticPolicy, "CartPole-v1", n_steps=256, seed=0)
+    trpo.learn(512, callback=cb)
+    assert [h["min_entropy"] for h in cb.history] == pytest.approx([0.6, 0.2])
+    assert trpo.policy.min_entropy == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="ProjectedActorCriticPolicy"):
+        PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64).learn(
+            64, callback=EntropyScheduleCallback(LinearEntropySchedule(0.5, 0.1))
+        )
+
+
+@pytest.mark.slow
+def test_metrics_callback_on_unprojected_ppo():
+    cb = EntropyMetricsCallback()
+    PPO("MlpPolicy", "BitFlip-v0", n_steps=256, batch_size=64, n_epochs=2, seed=0).learn(
+        512, callback=cb
+    )
+    assert len(cb.history) == 2
+    h = cb.history[0]
+    assert h["min_entropy"] is None and h["active_fraction"] is None
+    assert h["entropy"] == pytest.approx(math.log(4), abs=1e-3)
+    assert h["n_episodes"] == 256 // 40 and h["return_mean"] is not None
+    assert all(e["kl_old_new"] > 0 for e in cb.history)
+
+
+def test_aliases_defaults_and_rejections():
+    model = PPOInq("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64)
+    assert isinstance(model.policy, ProjectedActorCriticPolicy)
+    assert model.entropy_schedule.start == pytest.approx(0.99 * math.log(2))
+    assert model.entropy_schedule.end == 0.0
+    assert model.policy.min_entropy == pytest.approx(0.99 * math.log(2))
+    box = TRPOInq("MlpPolicy", "Pendulum-v1", n_steps=64, batch_size=64)
+    assert box.entropy_schedule.start == pytest.approx(0.5 * math.log(2 * math.pi * math.e))
+    assert box.entropy_schedule.end == pytest.approx(box.entropy_schedule.start - math.log(10))
+    assert rl.PPOInq is PPOInq and rl.TRPOInq is TRPOInq
+    assert issubclass(PPOInq, PPO) and issubclass(TRPOInq, TRPO)
+    for cls in (PPOInq, TRPOInq):
+        with pytest.raises(ValueError, match="use_sde"):
+            cls("MlpPolicy", "Pendulum-v1", use_sde=True)
+        with pytest.raises(ValueError, match="ProjectedActorCriticPolicy"):
+            cls(ActorCriticPolicy, "CartPole-v1")
+        with pytest.raises(ValueError, match="entropy_end"):
+            cls("MlpPolicy", "CartPole-v1", entropy_end=float("nan"))
+        with pytest.raises(ValueError, match="entropy_start"):
+            cls("MlpPolicy", "CartPole-v1", entropy_start=0.7)  # > log 2
+    with pytest.raises(ValueError, match="entropy_start"):  # TRPO: log n has no gradient
+        TRPOInq("MlpPolicy", "CartPole-v1", entropy_start=math.log(2))
+    PPOInq("MlpPolicy", "CartPole-v1", entropy_start=math.log(2), n_steps=64, batch_size=64)
+
+
+def test_linear_schedule():
+    s = LinearEntropySchedule(start=1.0, end=0.0)
+    s.begin(5, restart=True)
+    assert [s.step() for _ in range(5)] == pytest.approx([1.0, 0.75, 0.5, 0.25, 0.0])
+    assert s.step() == 0.0  # past the end: clamped
+    s.begin(1, restart=True)
+    assert s.step() == 1.0
+    # continuation from the middle of a schedule: no jump, reaches the end at the last iteration
+    s.begin(5, restart=True)
+    [s.step() for _ in range(2)]  # 1.0, 0.75
+    s.begin(3, restart=False)
+    assert [s.step() for _ in range(3)] == pytest.approx([0.5, 0.25, 0.0])
+    s.begin(2, restart=False)  # after a completed schedule the bound stays at the end
+    assert [s.step() for _ in range(2)] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="start"):
+        LinearEntropySchedule(start=float("inf"), end=0.0)
+    with pytest.raises(ValueError, match="n_iterations"):
+        s.begin(0, restart=True)
