@@ -7,4 +7,5 @@ EXPERIMENTS: dict[str, str] = {
     "demo": "experiments.demo",
     "appendix_b": "experiments.appendix_b",
     "fig1": "experiments.fig1",
+    "fig2": "experiments.fig2",
 }

@@ -1,0 +1,12 @@
+# Seconds-long variant of configs/fig2.yaml (used by tests/test_fig2.py): all five variants, one
+# seed, two policy iterations of 2 x 64 steps, PPO with 2 epochs.
+experiment: fig2
+algos: [TRPO, TRPO-Inq, PPO, PPO-Inq, PPO-BonusEnt]
+seeds: [0]
+n_bits: 3
+max_steps: 12
+total_timesteps: 256
+n_envs: 2
+trpo: {n_steps: 64, batch_size: 64, n_critic_updates: 2, cg_max_steps: 5}
+ppo: {n_steps: 64, batch_size: 64, n_epochs: 2}
+final_window: 2

@@ -1,0 +1,128 @@
+"""Throughput of PPO vs PPO-Inq and TRPO vs TRPO-Inq (SB3), side by side in one process.
+
+Each pair trains for the same number of steps with the same seed and SB3 defaults (one
+``DummyVecEnv``, one torch thread). Repetitions alternate the order (base first, then Inq first)
+so that drifting machine load hits both; the table gives the median steps/s of each and the
+median over repetitions of the per-repetition ratio Inq / base. The time of ``learn`` is measured,
+construction excluded; it includes the rollouts, the updates and, for Inq, the schedule callback
+and its per-iteration metrics. Steps/s are by process CPU time (one torch thread, so CPU time is
+the work done; on a shared machine wall time mostly measures the other processes), with the
+wall-clock ratio beside it.
+
+Usage::
+
+    python -m experiments.bench_sb3 [--steps 10000] [--reps 3] [--envs CartPole-v1 Pendulum-v1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+PAIRS = ("PPO", "TRPO")
+
+
+def _factories(name: str) -> tuple[Callable[..., object], Callable[..., object]]:
+    from sb3_contrib import TRPO
+    from stable_baselines3 import PPO
+
+    from rl.algos import PPOInq, TRPOInq
+
+    return {"PPO": (PPO, PPOInq), "TRPO": (TRPO, TRPOInq)}[name]
+
+
+def time_learn(
+    algo_cls: Callable[..., object], env_id: str, steps: int, seed: int
+) -> tuple[float, float]:
+    """CPU and wall seconds spent in ``algo_cls("MlpPolicy", env_id, seed=seed).learn(steps)``.
+
+    Args:
+        algo_cls: an SB3 algorithm class.
+        env_id: a gymnasium id.
+        steps: total timesteps.
+        seed: seed of the algorithm.
+
+    Returns:
+        ``(cpu_seconds, wall_seconds)`` of ``learn``.
+    """
+    model = algo_cls("MlpPolicy", env_id, seed=seed, device="cpu")
+    cpu, wall = time.process_time(), time.perf_counter()
+    model.learn(steps)  # type: ignore[attr-defined]
+    return time.process_time() - cpu, time.perf_counter() - wall
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, object]]:
+    """Run the benchmark and print the table.
+
+    Args:
+        argv: command-line arguments (``sys.argv[1:]`` if None).
+
+    Returns:
+        One row per (env, pair): steps/s of base and Inq, their ratio, the cost in percent.
+    """
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=10_000)
+    parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--envs", nargs="+", default=["CartPole-v1", "Pendulum-v1"])
+    parser.add_argument("--pairs", nargs="+", default=list(PAIRS), choices=PAIRS)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.reps < 1:
+        parser.error("--steps and --reps must be >= 1")
+
+    torch.set_num_threads(1)
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''} "
+        f"cpus={os.cpu_count()} load1={os.getloadavg()[0]:.2f} | python {platform.python_version()}"
+        f" torch {torch.__version__} | torch threads 1 | DummyVecEnv(1) | {args.steps} steps | "
+        f"{args.reps} reps, order alternated"
+    )
+    rows = []
+    for env_id in args.envs:
+        for pair in args.pairs:
+            base_cls, inq_cls = _factories(pair)
+            base_t: list[tuple[float, float]] = []
+            inq_t: list[tuple[float, float]] = []
+            for rep in range(args.reps):
+                order = [(base_cls, base_t), (inq_cls, inq_t)]
+                for cls, out in order if rep % 2 == 0 else order[::-1]:
+                    out.append(time_learn(cls, env_id, args.steps, args.seed + rep))
+            ratios = [b[0] / i[0] for b, i in zip(base_t, inq_t, strict=True)]
+            wall_ratios = [b[1] / i[1] for b, i in zip(base_t, inq_t, strict=True)]
+            ratio = statistics.median(ratios)
+            rows.append(
+                {
+                    "env": env_id,
+                    "pair": pair,
+                    "base_steps_per_s": args.steps / statistics.median(t[0] for t in base_t),
+                    "inq_steps_per_s": args.steps / statistics.median(t[0] for t in inq_t),
+                    "ratio": ratio,
+                    "cost_percent": 100.0 * (1.0 - ratio),
+                    "wall_ratio": statistics.median(wall_ratios),
+                    "ratios": ratios,
+                }
+            )
+    print()
+    print(
+        "| env | base | base steps/s (CPU) | Inq steps/s (CPU) | Inq/base | cost | "
+        "Inq/base (wall) | per-rep ratios (CPU) |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---|")
+    for r in rows:
+        per_rep = ", ".join(f"{x:.3f}" for x in r["ratios"])  # type: ignore[attr-defined]
+        print(
+            f"| {r['env']} | {r['pair']} | {r['base_steps_per_s']:.0f} | "
+            f"{r['inq_steps_per_s']:.0f} | {r['ratio']:.3f} | {r['cost_percent']:+.1f}% | "
+            f"{r['wall_ratio']:.3f} | {per_rep} |"
+        )
+    return rows
+
+
+if __name__ == "__main__":
+    main()
