@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.plotting import format_mean_std, plot_mean_std, write_table
+from experiments.plotting import format_mean_std, markdown_table, plot_mean_std, write_table
 from experiments.runner import Run
 
 __all__ = [
@@ -332,7 +332,8 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
 
     Returns:
         ``env``, ``algo``, per-iteration lists ``timesteps``, ``return`` (NaN where no episode
-        ended), ``entropy``, ``min_entropy`` (NaN for unconstrained variants), and
+        ended), ``entropy``, ``min_entropy`` and ``active_fraction`` (share of the rollout's
+        states where the projection was active; NaN for unconstrained variants), and
         ``final_return``, ``steps_per_s``.
     """
     env_id, algo = str(run.params["env"]), str(run.params["algo"])
@@ -358,6 +359,7 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
         "return": returns,
         "entropy": [_nan(h["entropy"]) for h in history],
         "min_entropy": [_nan(h["min_entropy"]) for h in history],
+        "active_fraction": [_nan(h.get("active_fraction")) for h in history],
         "final_return": float(np.mean(tail)) if tail else float("nan"),
         "steps_per_s": model.num_timesteps / seconds,
     }
@@ -439,4 +441,21 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             f"mean ± std over seeds), {cfg.total_timesteps} steps"
         ),
     )
+    active_rows = []
+    for algo in [a for a in algos if a.endswith("-Inq")]:
+        row = [algo]
+        for env in envs:
+            shares = [
+                float(np.mean(np.asarray(r["active_fraction"], dtype=float) > 0.0))
+                for _, r in by_key.get((env, algo), [])
+                if "active_fraction" in r
+            ]
+            row.append(f"{np.mean(shares):.2f}" if shares else "n/a")
+        active_rows.append(row)
+    if active_rows:
+        text += "\n" + markdown_table(
+            ["bound active in (share of iterations, mean over seeds)", *envs], active_rows
+        )
+        with open(outdir / "appendix_b.md", "w", encoding="utf-8") as f:
+            f.write(text)
     print(text)
