@@ -45,7 +45,10 @@ ppo_env: {}
 # paper does not give its value).
 bonus_ent_coef: 0.01
 # TRPO-Inq / PPO-Inq: the bound falls linearly, once per iteration, from the initial policy's
-# entropy to that of a std 0.1x the initial one in every action dimension.
-entropy_end_std_ratio: 0.1
+# entropy to that of a std 0.5x the initial one in every action dimension (-0.69 nats/dim). Not
+# given in the paper; chosen so that the bound binds: the baselines lower their entropy by only
+# ~0.2 nats/dim in their first 49k steps (reduced run), and a bound ending at 0.1x (-2.3 nats/dim)
+# never bound there. An estimate for 1M steps: check "bound active" in appendix_b.md.
+entropy_end_std_ratio: 0.5
 final_window: 10
 save_model: true

@@ -5,10 +5,11 @@
 # Walker2d 392 / 647, HalfCheetah 396 / 460, Ant 240 / 265. 40 runs x 49152 steps (24
 # iterations of 2048) ~ 5000 worker-seconds ~ 42 min on 2 workers.
 # Only the start of learning is visible at this budget (the paper uses 1M steps, 11 seeds).
-# entropy_end_std_ratio 0.9 (full config: 0.1): in 49152 steps the baselines lower their entropy
-# by only 0.1-0.2 nats per action dimension (measured, seed 0 of Hopper and Walker2d), so a bound
-# falling to a std 0.1x the initial one (-2.3 nats/dim) in 24 iterations never binds and the -Inq
-# runs equal their baselines; ending at 0.9x (-0.105 nats/dim) makes it bind within the budget.
+# entropy_end_std_ratio 0.9 (full config: 0.5): in 49152 steps the baselines lower their
+# entropy by only 0.1-0.2 nats per action dimension (measured, seed 0 of Hopper and Walker2d), so
+# a bound falling to a std 0.1x the initial one (-2.3 nats/dim) in 24 iterations never binds (a
+# first attempt at 0.1: the -Inq runs equalled their baselines); ending at 0.9x (-0.105 nats/dim)
+# makes it bind within the budget.
 experiment: appendix_b
 envs: [Hopper-v5, Walker2d-v5, HalfCheetah-v5, Ant-v5]
 algos: [TRPO, TRPO-Inq, PPO, PPO-Inq, PPO-BonusEnt]

@@ -122,7 +122,11 @@ class Config:
         normalize: wrap the environments in ``VecNormalize`` (observations and rewards).
         bonus_ent_coef: ``ent_coef`` of ``PPO-BonusEnt``, ``> 0``.
         entropy_end_std_ratio: the ``-Inq`` bound ends at the entropy of a Gaussian whose std is
-            this times the initial one in every dimension, in ``(0, 1]``.
+            this times the initial one in every dimension, in ``(0, 1]``. Default 0.5 (-0.69
+            nats per dimension at the end): the baselines lower their entropy by only about 0.2
+            nats per dimension in their first 49k steps (measured on Hopper/Walker2d), so a bound
+            that falls much faster (0.1, -2.3 nats/dim) lies below their own entropy and never
+            binds; 0.5 is an estimate for 1M steps, check the "bound active" table.
         final_window: iterations averaged for the final return of a run, ``>= 1``.
         save_model: save each run's model (and ``VecNormalize`` statistics) beside its
             TensorBoard logs.
@@ -140,7 +144,7 @@ class Config:
     ppo_env: dict[str, dict[str, Any]] = field(default_factory=dict)
     normalize: bool = True
     bonus_ent_coef: float = 0.01
-    entropy_end_std_ratio: float = 0.1
+    entropy_end_std_ratio: float = 0.5
     final_window: int = 10
     save_model: bool = True
 

@@ -51,7 +51,7 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
         if res["algo"].endswith("-Inq"):
             start, end = res["min_entropy"]
             assert start == pytest.approx(0.5 * d * math.log(2 * math.pi * math.e))  # H0
-            assert end == pytest.approx(start + d * math.log(0.1))  # two iterations: start, end
+            assert end == pytest.approx(start + d * math.log(0.5))  # two iterations: start, end
             assert all(h >= b - 1e-5 for h, b in zip(res["entropy"], res["min_entropy"]))
         else:
             assert all(math.isnan(b) for b in res["min_entropy"])
