@@ -12,7 +12,7 @@ seed: 0
 projection_betas: [0.02, 0.05, 0.09]
 projection_lrs: [0.01, 0.03]
 projection_steps: 100
-more_betas: [0.02, 0.05, 0.09]
+more_betas: [0.02, 0.05, 0.09, .inf]
 more_ridges: [1.0e-6, 1.0e-3, 1.0e-1]
 reps_unbiased: [false, true]
 kl_runs: [0, 1]

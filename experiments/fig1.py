@@ -7,7 +7,8 @@ Setting (defaults of :class:`Config`, repeated in ``configs/fig1.yaml``):
   hyper-parameter; the initial search distribution ``N(0, I)``
   (:func:`~rl.envs.toy_functions.fig1_initial_distribution`);
 * K = 27, 9, 6 and 3 samples per iteration, 100 iterations, KL bound eps = 0.1;
-* a small sweep per algorithm: ProjectionPS over beta x lr, MORE over beta x ridge, REPS over
+* a small sweep per algorithm: ProjectionPS over beta x lr (beta < eps, as the projection
+  requires), MORE over beta x ridge (beta also inf, the KL bound alone), REPS over
   the weighted-ML covariance estimate (maximum likelihood or unbiased). One run is one
   (algorithm, K, hyper-parameters) on all 11 functions at once (a batch of 11 independent
   search distributions), with the same sampling seed for every run.
@@ -32,6 +33,7 @@ the paper's claims; ``fig1_summary.json`` the same numbers.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,7 +67,8 @@ class Config:
         projection_betas: ProjectionPS entropy bounds (each in ``[0, eps)``).
         projection_lrs: ProjectionPS Adam learning rates.
         projection_steps: ProjectionPS gradient steps per update.
-        more_betas: MORE entropy bounds.
+        more_betas: MORE entropy bounds (``inf``: KL bound only; MORE, unlike the projection,
+            accepts beta >= eps).
         more_ridges: MORE ridge penalties of the quadratic model.
         reps_unbiased: REPS covariance estimates (False: maximum likelihood, True: unbiased).
         kl_runs: the two functions (indices) whose KL per iteration rows 2-3 show.
@@ -81,7 +84,7 @@ class Config:
     projection_betas: list[float] = field(default_factory=lambda: [0.02, 0.05, 0.09])
     projection_lrs: list[float] = field(default_factory=lambda: [0.01, 0.03])
     projection_steps: int = 100
-    more_betas: list[float] = field(default_factory=lambda: [0.02, 0.05, 0.09])
+    more_betas: list[float] = field(default_factory=lambda: [0.02, 0.05, 0.09, math.inf])
     more_ridges: list[float] = field(default_factory=lambda: [1e-6, 1e-3, 1e-1])
     reps_unbiased: list[bool] = field(default_factory=lambda: [False, True])
     kl_runs: list[int] = field(default_factory=lambda: [0, 1])
@@ -272,7 +275,7 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             ax.set_xlabel("iteration")
         for row in range(3):
             axes[row, j].grid(True, alpha=0.3)
-    axes[0, 0].set_ylabel("normalized return (mean ± std over functions)")
+    axes[0, 0].set_ylabel("normalized return (mean ± std)")
     axes[1, 0].set_ylabel("KL between successive distributions")
     axes[2, 0].set_ylabel("KL between successive distributions")
     axes[1, 0].legend(fontsize="x-small")
@@ -375,9 +378,15 @@ def _claims(finals: dict[tuple[str, int], np.ndarray], ks: list[int]) -> tuple[s
             p, r, m = (mean[key] for key in keys)
             holds = p > r and p > m
             out[f"K={k}: ProjectionPS above REPS and MORE"] = holds
+            pairs = []
+            for other in ("REPS", "MORE"):
+                diff = finals[("ProjectionPS", k)] - finals[(other, k)]
+                wins, losses = int((diff > 1e-3).sum()), int((diff < -1e-3).sum())
+                pairs.append(f"better than {other} on {wins}, worse on {losses} of {diff.size}")
             lines.append(
                 f"- K={k}: ProjectionPS {p:.3f} vs REPS {r:.3f}, MORE {m:.3f}: "
-                f"{'holds' if holds else 'does NOT hold'}"
+                f"{'holds' if holds else 'does NOT hold'} (per function, by > 0.001: "
+                f"{'; '.join(pairs)})"
             )
     keys = [("ProjectionPS", 27), ("REPS", 27), ("MORE", 27)]
     if 27 in ks and all(key in mean for key in keys):

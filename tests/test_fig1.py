@@ -45,7 +45,7 @@ def test_fig1_smoke_end_to_end(tmp_path, capsys):
 def test_full_config_grid():
     cfg = Config()
     ids = [r.id for r in runs(cfg)]
-    assert len(ids) == len(set(ids)) == 4 * (6 + 2 + 9)
+    assert len(ids) == len(set(ids)) == 4 * (6 + 2 + 12)
     assert cfg.sample_counts == [27, 9, 6, 3] and cfg.iterations == 100 and cfg.eps == 0.1
     assert len(cfg.function_seeds) == 11
     with pytest.raises(ValueError, match="projection_betas"):
