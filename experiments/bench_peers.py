@@ -8,6 +8,10 @@ successive search distributions :math:`\mathcal N(m, \sigma^2C)` is measured all
 three run all 11 functions as one batch; their time per update is the batched time divided by
 the number of functions (also printed undivided).
 
+Hyper-parameters: ProjectionPS beta = 0.05 with its defaults (Adam, lr 0.01, 100 steps), MORE
+beta = 0.05 and ridge 1e-3, REPS maximum-likelihood fit, CMA-ES ``cma``'s defaults; none tuned
+for this benchmark (the Fig. 1 sweep found beta = 0.09 and, at small K, ridge 0.1 better).
+
 Printed per K and method: the final normalized return (exact expected return of the last
 distribution, mapped to [0, 1] per function with the min/max over all methods of this benchmark
 and iterations), the largest KL between successive distributions, and the time per update.

@@ -14,7 +14,8 @@ torch.set_num_threads(1)
 
 
 def _kl_of_weights(returns, eta):
-    p = torch.softmax(returns / eta[:, None], -1)
+    # shift first: (f - max f) is exact for close returns, f / eta alone would lose digits
+    p = torch.softmax((returns - returns.amax(-1, keepdim=True)) / eta[:, None], -1)
     return torch.special.xlogy(p, p * returns.shape[-1]).sum(-1)
 
 

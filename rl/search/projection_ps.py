@@ -51,8 +51,14 @@ class ProjectionPS(SearchDistribution):
         optimizer: an optimizer class (or factory) called as ``optimizer(params, lr=lr,
             **optimizer_kwargs)``; default :class:`torch.optim.Adam`.
         lr: learning rate, ``(0, inf)``; in whitened units (q's standard deviations per step for
-            the mean; log-scale units for the Cholesky diagonal). Default 0.05.
-        steps: gradient steps per update, ``>= 1``. Default 100.
+            the mean; log-scale units for the Cholesky diagonal). Default 0.01.
+        steps: gradient steps per update, ``>= 1``. Default 100. The defaults were chosen on 22
+            held-out toy functions (:func:`rl.envs.toy_functions.random_toy_functions` with
+            seeds 100..121, not the Fig. 1 seeds), K = 3 and 9, eps = 0.1, beta = 0.05, 100
+            iterations, over lr in {0.003, 0.01, 0.03, 0.1, 0.3} x steps in {25, 100, 200}:
+            large steps (lr >= 0.1) over-fit the K-sample objective and did worst; lr = 0.01
+            with 100 steps reached 0.89 (K=3) and 0.95 (K=9) of the maximum expected return,
+            within 0.015 of 200-400 steps at half the cost.
         optimizer_kwargs: extra keyword arguments of the optimizer.
         standardize_returns: if True (default), the returns of each update are standardized,
             :math:`f \to (f - \bar f)/s_f` (a baseline and a scale, which make ``lr`` independent
@@ -77,7 +83,7 @@ class ProjectionPS(SearchDistribution):
         beta: float = 0.05,
         seed: int | None = None,
         optimizer: OptimizerFactory = torch.optim.Adam,
-        lr: float = 0.05,
+        lr: float = 0.01,
         steps: int = 100,
         optimizer_kwargs: dict[str, Any] | None = None,
         standardize_returns: bool = True,
