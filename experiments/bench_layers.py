@@ -8,7 +8,9 @@ For every layer, batch size and dimension this times one forward and backward pa
 * ``copy``: copying the input tensors once (the memory-traffic floor),
 
 with the same downstream loss (a fixed random linear functional of the outputs), interleaved and
-repeated, and prints the ratios ``proj/plain`` and ``proj/copy`` of the per-round minima. Run:
+repeated, and prints the ratios ``proj/plain`` and ``proj/copy`` of the per-round minima. In the
+``... exact`` rows ``proj`` is the ``exact=True`` variant and ``plain`` the closed form, so
+``proj/plain`` is the cost of exact over closed form. Run:
 
     python -m experiments.bench_layers            # full table (a few minutes on 2 cores)
     python -m experiments.bench_layers --quick    # batch 1e2 and 1e4 only
@@ -106,6 +108,27 @@ CASES: list[Case] = [
         lambda batch, n, gen: (torch.randn(batch, max(n, 2), generator=gen) * 3,),
         lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1])),),
         lambda z: (torch.log_softmax(z, -1),),
+    ),
+    Case(
+        "E+KL diag exact",
+        False,
+        _gauss_inputs(False, True),
+        lambda m, lam, qm, qs: PF.entropy_kl_projection(m, lam, qm, qs, 0.1, 0.05, exact=True),
+        lambda m, lam, qm, qs: PF.entropy_kl_projection(m, lam, qm, qs, 0.1, 0.05),
+    ),
+    Case(
+        "E+KL full exact",
+        True,
+        _gauss_inputs(True, True),
+        lambda m, p, qm, qa: PF.entropy_kl_projection(m, p, qm, qa, 0.1, 0.05, exact=True),
+        lambda m, p, qm, qa: PF.entropy_kl_projection(m, p, qm, qa, 0.1, 0.05),
+    ),
+    Case(
+        "softmax exact",
+        False,
+        lambda batch, n, gen: (torch.randn(batch, max(n, 2), generator=gen) * 3,),
+        lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1]), exact=True),),
+        lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1])),),
     ),
 ]
 

@@ -5,6 +5,7 @@ leading batch dimensions, differentiable (twice) and usable under ``torch.func.v
 """
 
 from .entropy import entropy_projection, entropy_projection_diag, entropy_shift
+from .exact import boundary_mix_with_uniform
 from .gaussian import (
     LOG_2PI_E,
     gaussian_entropy,
@@ -19,6 +20,7 @@ from .softmax import softmax_entropy, softmax_entropy_projection
 
 __all__ = [
     "LOG_2PI_E",
+    "boundary_mix_with_uniform",
     "entropy_kl_inverse",
     "entropy_kl_projection",
     "entropy_projection",

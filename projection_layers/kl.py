@@ -42,6 +42,7 @@ from torch import Tensor
 
 from ._ops import logaddexp
 from .entropy import projected_log_std
+from .exact import dampen_exact_diag, dampen_exact_full
 from .gaussian import LOG_2PI_E, kl_parts_log_std
 from .validation import (
     as_bound,
@@ -172,6 +173,7 @@ def entropy_kl_projection(
     q_scale_tril: Tensor,
     eps: float | Tensor,
     beta: float | Tensor,
+    exact: bool = False,
 ) -> tuple[Tensor, Tensor]:
     r"""The combined projection of Sec. 3: entropy bound (Prop. 2), then KL bound.
 
@@ -189,6 +191,9 @@ def entropy_kl_projection(
         q_scale_tril: Cholesky factor of q ``[..., d, d]``, or q's std ``[..., d]`` (diagonal case).
         eps: KL bound, > 0.
         beta: entropy-loss bound, in [0, eps).
+        exact: if True, land on :math:`\mathrm{KL} = \epsilon` whenever the KL bound is active:
+            where the closed form keeps the mean, the covariance interpolation solves
+            :math:`r_q + e_q = \epsilon - m_q` instead (see :mod:`projection_layers.exact`).
 
     Returns:
         ``(mean, scale_tril)``, or ``(mean, std)`` in the diagonal case.
@@ -202,16 +207,19 @@ def entropy_kl_projection(
     eps_t = as_bound(eps, q_mean)
     beta_t = as_bound(beta, q_mean)
     d = q_mean.shape[-1]
+    dampen_diag, dampen_full = (
+        (dampen_exact_diag, dampen_exact_full) if exact else (_dampen_diag, _dampen_full)
+    )
     if diagonal:
         q_log_std = q_scale_tril.log()
         c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta_t
         log_std = projected_log_std(tril_param, c)
-        return _dampen_diag(mean_param, log_std, q_mean, q_log_std, eps_t, _eta2_entropy_kl)
+        return dampen_diag(mean_param, log_std, q_mean, q_log_std, eps_t, _eta2_entropy_kl)
     q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
     c = 0.5 * d * LOG_2PI_E + q_log_diag.sum(-1) - beta_t
     log_diag = projected_log_std(torch.diagonal(tril_param, dim1=-2, dim2=-1), c)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
-    return _dampen_full(
+    return dampen_full(
         mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_entropy_kl
     )
 
@@ -222,6 +230,7 @@ def kl_projection(
     q_mean: Tensor,
     q_scale_tril: Tensor,
     eps: float | Tensor,
+    exact: bool = False,
 ) -> tuple[Tensor, Tensor]:
     r"""KL bound only: :math:`\mathrm{KL}(\pi\|q) \le \epsilon`, no entropy bound.
 
@@ -230,16 +239,19 @@ def kl_projection(
     :math:`\eta_2 = \epsilon/\mathrm{KL}` (see :func:`_eta2_kl`; the paper's rule needs
     :math:`e \le \beta < \epsilon`, which does not hold without an entropy bound).
 
-    Args and returns as :func:`entropy_kl_projection`, without ``beta``.
+    Args and returns as :func:`entropy_kl_projection`, without ``beta`` (``exact`` likewise).
     """
     check_positive("eps", eps)
     diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
     eps_t = as_bound(eps, q_mean)
+    dampen_diag, dampen_full = (
+        (dampen_exact_diag, dampen_exact_full) if exact else (_dampen_diag, _dampen_full)
+    )
     if diagonal:
-        return _dampen_diag(mean_param, tril_param, q_mean, q_scale_tril.log(), eps_t, _eta2_kl)
+        return dampen_diag(mean_param, tril_param, q_mean, q_scale_tril.log(), eps_t, _eta2_kl)
     log_diag = torch.diagonal(tril_param, dim1=-2, dim2=-1)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
-    return _dampen_full(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_kl)
+    return dampen_full(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_kl)
 
 
 def entropy_kl_inverse(q_mean: Tensor, q_scale_tril: Tensor) -> tuple[Tensor, Tensor]:

@@ -96,6 +96,8 @@ class SoftmaxEntropyProjection(_BoundMixin):
 
     Args:
         min_entropy: :math:`\beta \le \log n` (checked on the first call, when n is known).
+        exact: land on :math:`\mathcal H = \beta` where the bound is active (the mixture weight
+            from a few Newton steps) instead of the closed form, which lands inside.
 
     Example:
         >>> proj = SoftmaxEntropyProjection(min_entropy=0.5)
@@ -103,17 +105,18 @@ class SoftmaxEntropyProjection(_BoundMixin):
         >>> dist = torch.distributions.Categorical(logits=log_p)
     """
 
-    def __init__(self, min_entropy: float | Tensor) -> None:
+    def __init__(self, min_entropy: float | Tensor, exact: bool = False) -> None:
         super().__init__()
         self._check_bound(min_entropy)
         self._init_bound(min_entropy)
+        self.exact = bool(exact)
 
     def forward(self, logits: Tensor, min_entropy: float | Tensor | None = None) -> Tensor:
         """Project ``logits``; ``min_entropy`` overrides the stored bound for this call."""
-        return softmax_entropy_projection(logits, self._bound(min_entropy, logits))
+        return softmax_entropy_projection(logits, self._bound(min_entropy, logits), self.exact)
 
     def extra_repr(self) -> str:
-        return f"min_entropy={self.min_entropy}"
+        return f"min_entropy={self.min_entropy}" + (", exact=True" if self.exact else "")
 
 
 class _TrustRegion(nn.Module):
@@ -131,20 +134,23 @@ class GaussianKLProjection(_TrustRegion):
 
     Args:
         eps: the KL bound, > 0.
+        exact: land on :math:`\mathrm{KL} = \epsilon` whenever the bound is active (see
+            :mod:`projection_layers.exact`).
     """
 
-    def __init__(self, eps: float) -> None:
+    def __init__(self, eps: float, exact: bool = False) -> None:
         super().__init__()
         check_positive("eps", eps)
         self.eps = float(eps)
+        self.exact = bool(exact)
 
     def forward(
         self, mean_param: Tensor, tril_param: Tensor, q_mean: Tensor, q_scale_tril: Tensor
     ) -> tuple[Tensor, Tensor]:
-        return kl_projection(mean_param, tril_param, q_mean, q_scale_tril, self.eps)
+        return kl_projection(mean_param, tril_param, q_mean, q_scale_tril, self.eps, self.exact)
 
     def extra_repr(self) -> str:
-        return f"eps={self.eps}"
+        return f"eps={self.eps}" + (", exact=True" if self.exact else "")
 
 
 class GaussianEntropyKLProjection(_TrustRegion):
@@ -161,6 +167,8 @@ class GaussianEntropyKLProjection(_TrustRegion):
         eps: the KL bound, > 0.
         beta: the entropy-loss bound, ``0 <= beta < eps`` (for beta >= eps the entropy bound is
             superfluous and the paper's covariance step is not defined).
+        exact: land on :math:`\mathrm{KL} = \epsilon` whenever the KL bound is active, where the
+            closed form of Sec. 3 can land inside (see :mod:`projection_layers.exact`).
 
     Example:
         >>> proj = GaussianEntropyKLProjection(eps=0.1, beta=0.05)
@@ -169,21 +177,22 @@ class GaussianEntropyKLProjection(_TrustRegion):
         >>> mean, scale_tril = proj(mean_p, tril_p, q_mean, q_scale_tril)
     """
 
-    def __init__(self, eps: float, beta: float) -> None:
+    def __init__(self, eps: float, beta: float, exact: bool = False) -> None:
         super().__init__()
         check_eps_beta(eps, beta)
         self.eps = float(eps)
         self.beta = float(beta)
+        self.exact = bool(exact)
 
     def forward(
         self, mean_param: Tensor, tril_param: Tensor, q_mean: Tensor, q_scale_tril: Tensor
     ) -> tuple[Tensor, Tensor]:
         return entropy_kl_projection(
-            mean_param, tril_param, q_mean, q_scale_tril, self.eps, self.beta
+            mean_param, tril_param, q_mean, q_scale_tril, self.eps, self.beta, self.exact
         )
 
     def extra_repr(self) -> str:
-        return f"eps={self.eps}, beta={self.beta}"
+        return f"eps={self.eps}, beta={self.beta}" + (", exact=True" if self.exact else "")
 
 
 __all__ = [

@@ -26,6 +26,7 @@ from torch import Tensor
 
 from ._fast import mixture_alpha_cap, softmax_projection_fast
 from ._ops import logaddexp
+from .exact import boundary_mix_with_uniform
 from .validation import _can_inspect, as_bound, is_plain_eager
 
 
@@ -84,13 +85,18 @@ def mix_with_uniform(log_p: Tensor, alpha: Tensor, active: Tensor) -> Tensor:
     return torch.where(active.unsqueeze(-1), mixed, log_p)
 
 
-def softmax_entropy_projection(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
+def softmax_entropy_projection(
+    logits: Tensor, min_entropy: float | Tensor, exact: bool = False
+) -> Tensor:
     r"""Sec. 6: log-probabilities of a distribution with entropy :math:`\ge` ``min_entropy``.
 
     Args:
         logits: unnormalised logits ``[..., n]``.
         min_entropy: :math:`\beta \le \log n`; a float or a tensor broadcasting with
             ``logits[..., 0]`` (one bound per state).
+        exact: if True, the mixture weight solves :math:`\mathcal H = \beta` (a few safeguarded
+            Newton steps) so that the result lies on the bound where it is active (see
+            :mod:`projection_layers.exact`); else the closed form of Sec. 6.
 
     Returns:
         Log-probabilities ``[..., n]``; equal to ``log_softmax(logits)`` where the bound holds.
@@ -101,6 +107,8 @@ def softmax_entropy_projection(logits: Tensor, min_entropy: float | Tensor) -> T
     if logits.dim() < 1 or logits.shape[-1] < 1:
         raise ValueError(f"logits must have shape [..., n] with n >= 1, got {tuple(logits.shape)}")
     _check_min_entropy(min_entropy, logits.shape[-1])
+    if exact:
+        return boundary_mix_with_uniform(logits, min_entropy)
     if is_plain_eager(logits):
         return softmax_projection_fast(logits, as_bound(min_entropy, logits), _reference)
     return _reference(logits, min_entropy)

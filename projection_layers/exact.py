@@ -1,0 +1,517 @@
+r"""Exact-boundary variants of the soft-max (Sec. 6) and KL (Sec. 3) projections, beyond the paper.
+
+Both closed forms of the paper land strictly inside the constraint set in some cases. With
+``exact=True`` the layers land on the boundary whenever the bound is active, by solving one scalar
+equation per distribution. Feasible inputs are returned unchanged, as with the closed forms.
+
+Soft-max. For :math:`r = \operatorname{softmax}(z)` with :math:`\mathcal H(r) < \beta \le \log n`
+let :math:`p(\alpha) = \alpha r + (1-\alpha)u`. :math:`\phi(\alpha) = \mathcal H(p(\alpha))` is
+concave (:math:`\mathcal H` is concave and :math:`p` affine), :math:`\phi(0) = \log n` is its
+maximum, so :math:`\phi'(0) = 0` and :math:`\phi` decreases on [0, 1], strictly unless r = u:
+:math:`\phi''(\alpha) = -\sum_i (r_i - 1/n)^2/p_i < 0`. Hence :math:`\phi(\alpha) = \beta` has
+exactly one root in :math:`[\alpha_{cf}, 1)`, where :math:`\alpha_{cf}` is the closed form of
+Sec. 6 (:math:`\phi(\alpha_{cf}) \ge \beta`) and :math:`\phi(1) = \mathcal H(r) < \beta`.
+
+Gaussian. With :math:`M = A_q^{-1}A` and :math:`\lambda_j` the eigenvalues of :math:`MM^T`
+(:math:`\lambda_j = \sigma_j^2/\sigma_{q,j}^2` for diagonal covariances), the covariance part of the
+KL after :math:`\Sigma' = (1-\eta)\Sigma_q + \eta\Sigma` is
+
+.. math::
+    c(\eta) = r_q(\Sigma') + e_q(\Sigma')
+    = \tfrac12\sum_j\big[\eta(\lambda_j-1) - \log(1 + \eta(\lambda_j - 1))\big],
+
+the equation :math:`x + \log x = y` that Sec. 3 leaves open. :math:`c(0) = c'(0) = 0`,
+:math:`c'(\eta) = \frac\eta2\sum_j\frac{(\lambda_j-1)^2}{1+\eta(\lambda_j-1)} > 0` for
+:math:`\eta > 0` (unless every :math:`\lambda_j = 1`, i.e. :math:`\Sigma = \Sigma_q`), so c is
+convex and strictly increasing on [0, 1], with :math:`c(1) = r + e`.
+
+What "exact" means for the KL projection. Let :math:`\mathrm{KL} = m + c(1) > \epsilon` (active) and
+let :math:`\eta_p` be the closed-form interpolation of the chosen rule (Sec. 3 for
+``entropy_kl_projection``, :math:`\epsilon/\mathrm{KL}` for ``kl_projection``), :math:`c_p =
+c(\eta_p)`.
+
+* If :math:`m > \epsilon - c_p`, the closed form already moves the mean to
+  :math:`m' = \epsilon - c_p` and :math:`\mathrm{KL}' = \epsilon`; the exact variant returns the
+  same distribution.
+* Otherwise (the case where the paper's projection lands inside) the mean is kept and the
+  covariance alone absorbs the remaining budget: :math:`\eta^* \in [\eta_p, 1)` with
+  :math:`c(\eta^*) = \epsilon - m`. It exists and is unique because c is continuous and strictly
+  increasing, :math:`c(\eta_p) \le \epsilon - m` (the case condition) and
+  :math:`c(1) = \mathrm{KL} - m > \epsilon - m`. Then :math:`\mathrm{KL}' = m + c(\eta^*) =
+  \epsilon`.
+
+So the result is on the boundary :math:`\mathrm{KL} = \epsilon` for every active input. The
+entropy bound still holds: :math:`e_q` is convex in :math:`\eta` with :math:`e_q(0) = 0`, so
+:math:`e_q(\Sigma') \le \eta\max(e, 0) \le \beta`. The map is continuous where the two cases meet
+(:math:`\eta^* = \eta_p` there) and at the active boundary (:math:`\eta^* \to 1` as
+:math:`\mathrm{KL} \downarrow \epsilon`; the closed form of Sec. 3 jumps there when :math:`e < 0`,
+since then :math:`\eta_p \to \epsilon/(m + r) < 1`).
+
+The solvers. A fixed number of safeguarded Newton steps (:data:`NEWTON_STEPS`) from a bracket
+whose left end is feasible: a step that is not finite or leaves the bracket is replaced by
+bisection, and the bracket shrinks with the sign of every evaluation. Each equation is written so
+that it is close to linear in the variable at both ends of the bracket:
+
+* soft-max: :math:`\log(\log n - \mathcal H(p)) = \log(\log n - \beta)` in :math:`v = \log\alpha
+  \in [v_{lo}, 0]` (:math:`\log n - \mathcal H(p) = \mathrm{KL}(p\|u) \approx \alpha^2\chi^2/2` near
+  0; the root near 1 is resolved in :math:`1 - \alpha = -\mathrm{expm1}(v)`), with
+  :math:`v_{lo} = \max(\log\alpha_{cf}, \frac12\log\frac{\log n - \beta}{\chi^2(r\|u)})`: feasible
+  since :math:`\mathrm{KL}(p\|u) \le \chi^2(p\|u) = \alpha^2\chi^2(r\|u)`;
+* Gaussian: :math:`\log\frac{c}{c(1) - c} = \log\frac{t}{c(1) - t}`, :math:`t = \epsilon - m`, in
+  :math:`u = \log\frac{\eta}{1-\eta}` (:math:`c \approx c''(0)\eta^2/2` near 0,
+  :math:`c(1) - c \approx c'(1)(1-\eta)` near 1), from the larger of :math:`\eta_p` and
+  :math:`\sqrt{4t/Q}`, :math:`Q = \sum_j(e^{|\log\lambda_j|} - 1)^2` (feasible since
+  :math:`c(\eta) \le \eta^2 Q/4`). For full covariances the :math:`\lambda_j` are the squared
+  singular values of M and the root is found in float64 (no autograd).
+
+No data-dependent Python branching: the solvers are plain tensor code with a fixed step count,
+usable under ``torch.func.vmap``. Measured accuracy (sweeps over random and extreme inputs, and the
+property tests): float64 entropy within 1e-14 of :math:`\beta`, KL within ~1e-12 relative of
+:math:`\epsilon`; float32 within its rounding (entropy ~4e-6, KL ~2e-4 relative).
+
+Derivatives. Soft-max: a ``torch.autograd.Function`` whose backward applies the implicit function
+theorem in closed form, :math:`dv = -(\partial F/\partial v)^{-1}dF` with
+:math:`F = \mathcal H(p) - \beta` (derivatives with respect to the logits and to :math:`\beta`).
+It uses only its saved inputs and outputs (the log-probabilities and v) with differentiable ops, so
+double backward (TRPO's Fisher-vector products) differentiates through it again: first and second
+derivatives are both exact (``gradgradcheck`` passes). Gaussian: the root :math:`\eta^*` is
+computed detached and followed by one differentiable Newton correction,
+:math:`\eta = \eta^* - (c(\eta^*; x) - (\epsilon - m(x)))/c'(\eta^*)` with :math:`c'` detached,
+applied to the output to first order (:math:`L(\eta) \approx L(\eta^*) + (\eta - \eta^*)\,
+\partial L/\partial\eta`, with :math:`\partial L/\partial\eta` detached). Its value is
+:math:`\eta^*` up to rounding and its first derivatives are exactly those of the implicit function;
+its second derivatives are not exact (they miss the curvature of :math:`\eta^*(x)`; ProjectionPS,
+the user of the KL projection, is first order).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ._ops import logaddexp
+from .gaussian import kl_parts_log_std
+
+Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
+
+NEWTON_STEPS: dict[str, dict[torch.dtype, int]] = {
+    "softmax": {torch.float64: 5, torch.float32: 3},
+    "gaussian": {torch.float64: 5, torch.float32: 4},
+}
+"""Safeguarded Newton steps per root, by solver and dtype (other dtypes: the float32 count).
+
+Chosen from sweeps over random and extreme inputs: with these counts the float64 results are on
+the boundary to ~1e-14 (soft-max entropy) and ~1e-12 relative (Gaussian KL), the float32 results
+to their rounding level; one step fewer costs several digits in float64."""
+
+
+def _steps(kind: str, dtype: torch.dtype) -> int:
+    table = NEWTON_STEPS[kind]
+    return table.get(dtype, table[torch.float32])
+
+
+def _log_floor(dtype: torch.dtype) -> float:
+    """Smallest log-weight used, log(tiny) + 1: the weight stays a normal number."""
+    return math.log(torch.finfo(dtype).tiny) + 1.0
+
+
+def _bracketed_newton(
+    fn: Callable[[Tensor], tuple[Tensor, Tensor]], lo: Tensor, hi: Tensor, steps: int
+) -> Tensor:
+    """Root of an increasing ``F`` in ``[lo, hi]`` (``F(lo) <= 0 <= F(hi)``), elementwise.
+
+    ``fn(v) -> (F(v), F'(v))``. Starting at ``lo``, each step evaluates F, shrinks the bracket,
+    and takes the Newton step, or the bisection step if the Newton step is not finite or leaves
+    the bracket. A NaN value of F counts as positive (too far right). Returns the last point.
+    """
+    v = lo
+    for _ in range(steps):
+        val, slope = fn(v)
+        right = ~(val <= 0)
+        lo = torch.where(right, lo, v)
+        hi = torch.where(right, v, hi)
+        newton = v - val / slope
+        ok = torch.isfinite(newton) & (newton >= lo) & (newton <= hi)
+        v = torch.where(ok, newton, 0.5 * (lo + hi))
+    return v
+
+
+def _mixture(log_alpha: Tensor, r: Tensor) -> Tensor:
+    r""":math:`p = \alpha r + (1-\alpha)/n` from :math:`\log\alpha`, floored at ``tiny``."""
+    n = r.shape[-1]
+    alpha = log_alpha.exp().unsqueeze(-1)
+    rest = -torch.expm1(log_alpha).unsqueeze(-1) / n
+    return torch.addcmul(rest, alpha, r).clamp_min(torch.finfo(r.dtype).tiny)
+
+
+def _softmax_root(
+    log_r: Tensor, r: Tensor, beta: Tensor, entropy: Tensor, active: Tensor
+) -> Tensor:
+    r""":math:`v = \log\alpha` with :math:`\mathcal H(\alpha r + (1-\alpha)u) = \beta` where
+    ``active`` (else 0), by Newton on :math:`\log(\log n - \mathcal H) = \log(\log n - \beta)`.
+
+    No autograd. The bracket is :math:`[\max(\log\alpha_{cf},
+    \frac12\log\frac{\log n - \beta}{\chi^2(r\|u)}), 0]`.
+    """
+    n = r.shape[-1]
+    log_n = math.log(n)
+    tiny = torch.finfo(r.dtype).tiny
+    floor = _log_floor(r.dtype) + log_n
+    gap = log_n - beta
+    log_target = gap.clamp_min(tiny).log()
+    divergence = torch.where(active, log_n - entropy, torch.ones_like(entropy))
+    chi2 = torch.expm1(log_r + log_n).square().mean(-1).clamp_min(tiny)
+    lo = torch.maximum((gap / divergence).clamp_min(tiny).log(), 0.5 * (log_target - chi2.log()))
+    lo = lo.clamp(floor, 0.0)
+    r_c = r - 1.0 / n
+
+    def fn(v: Tensor) -> tuple[Tensor, Tensor]:
+        p = _mixture(v, r)
+        log_p = p.log()
+        g = (log_n + torch.linalg.vecdot(p, log_p)).clamp_min(tiny)  # log n - H(p)
+        # d(log n - H)/d log(alpha) = alpha sum_i (r_i - 1/n) log p_i
+        return g.log() - log_target, v.exp() * torch.linalg.vecdot(r_c, log_p) / g
+
+    v = _bracketed_newton(fn, lo, torch.zeros_like(lo), _steps("softmax", r.dtype))
+    return torch.where(active, v, torch.zeros_like(v))
+
+
+class _BoundaryMixture(torch.autograd.Function):
+    r""":math:`(z, \beta) \mapsto (\log p, v, \log r)` with :math:`r = \operatorname{softmax}(z)`,
+    :math:`p = \alpha r + (1-\alpha)/n`, :math:`v = \log\alpha`, :math:`\mathcal H(p) = \beta` where
+    :math:`\mathcal H(r) < \beta`, else :math:`p = r`, :math:`v = 0`.
+
+    Backward (implicit function theorem), with :math:`y = \log p` and
+    :math:`F = -\sum_i p_i y_i - \beta`:
+    :math:`\partial y_i/\partial\log r_j = \delta_{ij}\,\alpha r_i/p_i`,
+    :math:`\partial y_i/\partial v = \alpha(r_i - 1/n)/p_i`,
+    :math:`\partial F/\partial\log r_j = -(y_j + 1)\alpha r_j`,
+    :math:`\partial F/\partial v = -\alpha\sum_i (y_i + 1)(r_i - 1/n)`,
+    :math:`\partial F/\partial\beta = -1` and :math:`dv = -(\partial F/\partial v)^{-1}dF`; then
+    the ``log_softmax`` backward. It uses only the saved inputs and outputs, with differentiable
+    ops, so double backward through it is exact.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(logits: Tensor, beta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        log_r = torch.log_softmax(logits, dim=-1)
+        r = log_r.exp()
+        entropy = -torch.linalg.vecdot(r, log_r)
+        active = entropy < beta
+        v = _softmax_root(log_r, r, beta, entropy, active)
+        out = torch.where(active.unsqueeze(-1), _mixture(v, r).log(), log_r)
+        return out, v, log_r
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        logits, beta = inputs
+        out, v, log_r = output
+        ctx.mark_non_differentiable(log_r)
+        ctx.save_for_backward(logits, beta, out, v, log_r)
+
+    @staticmethod
+    def backward(ctx, g_out: Tensor, g_v: Tensor, _g_log_r: Tensor):
+        logits, beta, out, v, log_r = ctx.saved_tensors
+        if torch.is_grad_enabled():  # double backward: log r as a function of the logits
+            log_r = torch.log_softmax(logits, dim=-1)
+        n = logits.shape[-1]
+        tiny = torch.finfo(logits.dtype).tiny
+        r = log_r.exp()
+        active = (-torch.linalg.vecdot(r, log_r) < beta).unsqueeze(-1)
+        alpha = v.exp().unsqueeze(-1)
+        alpha_r = alpha * r
+        inv_p = torch.exp(-out)
+        r_c = r - 1.0 / n
+        df_dv = -alpha * torch.linalg.vecdot(out + 1.0, r_c).unsqueeze(-1)
+        df_dv = torch.where(active & (df_dv < -tiny), df_dv, -torch.ones_like(df_dv))
+        s = torch.linalg.vecdot(g_out, alpha * r_c * inv_p).unsqueeze(-1) + g_v.unsqueeze(-1)
+        coef = torch.where(active, s / df_dv, torch.zeros_like(s))
+        g_log_r = torch.where(active, g_out * alpha_r * inv_p, g_out)
+        g_log_r = g_log_r + coef * (out + 1.0) * alpha_r
+        g_logits = g_log_r - r * g_log_r.sum(-1, keepdim=True)
+        return g_logits, coef.squeeze(-1)
+
+
+def boundary_mix_with_uniform(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
+    r"""Exact Sec. 6 projection: entropy exactly ``min_entropy`` where the bound is active.
+
+    Returns :math:`\log(\alpha r + (1-\alpha)/n)`, :math:`r = \operatorname{softmax}(z)`, with
+    :math:`\alpha\in(0, 1]` the root of :math:`\mathcal H(\alpha r + (1-\alpha)u) = \beta` where
+    :math:`\mathcal H(r) < \beta`, and ``log_softmax(logits)`` elsewhere (see the module
+    docstring). Differentiable twice, exactly, and usable under ``torch.func.vmap``.
+
+    Args:
+        logits: logits ``[..., n]`` (or normalised log-probabilities: the result is the same).
+        min_entropy: :math:`\beta \le \log n`, a float or a tensor broadcasting with
+            ``logits[..., 0]``.
+
+    Returns:
+        Log-probabilities ``[..., n]``.
+    """
+    n = logits.shape[-1]
+    beta = torch.as_tensor(min_entropy, dtype=logits.dtype, device=logits.device)
+    batch = torch.broadcast_shapes(logits.shape[:-1], beta.shape)
+    out, _, _ = _BoundaryMixture.apply(logits.expand(*batch, n), beta.expand(batch))
+    return out
+
+
+class _Eigen(NamedTuple):
+    r"""Per-eigenvalue constants of :math:`c(\eta)`: :math:`\lambda_j`, :math:`\lambda_j - 1`,
+    :math:`1/\lambda_j - 1` (overflow-safe) and :math:`c(1)`."""
+
+    lam: Tensor
+    w: Tensor
+    w_inv: Tensor
+    c1: Tensor
+
+
+def _eigen(log_lam: Tensor, c1: Tensor) -> _Eigen:
+    top = torch.finfo(log_lam.dtype).max
+    return _Eigen(
+        log_lam.exp().clamp_max(top),
+        torch.expm1(log_lam).clamp_max(top),
+        torch.expm1(-log_lam).clamp_max(top),
+        c1,
+    )
+
+
+def _cov_terms(log_eta: Tensor, log_gamma: Tensor, eig: _Eigen) -> tuple[Tensor, Tensor, Tensor]:
+    r""":math:`c(\eta)`, :math:`c(1) - c(\eta)` and :math:`dc/du` (u: the logit of
+    :math:`\eta`), each accurate where it is small.
+
+    With :math:`x_j = \eta(\lambda_j - 1)`, :math:`s_j = 1 + x_j = 1 - \eta + \eta\lambda_j`:
+    :math:`c = \frac12\sum_j[x_j - \log(1 + x_j)]` (used for :math:`\eta \le 1/2`, where
+    :math:`s_j \ge 1/2`), :math:`c(1) - c = \frac12\sum_j[(1-\eta)(\lambda_j - 1) +
+    \log(1 + (1-\eta)(1/\lambda_j - 1))]` (used for :math:`\eta > 1/2`; the other one is then the
+    difference from :math:`c(1)`, which is at least :math:`c(1)/2` by convexity), and
+    :math:`dc/du = \eta(1-\eta)c'(\eta) = \frac{1-\eta}2\sum_j x_j^2/s_j`.
+    """
+    eta, gamma = log_eta.exp().unsqueeze(-1), log_gamma.exp().unsqueeze(-1)
+    x = eta * eig.w
+    c = 0.5 * (x - torch.log1p(x)).sum(-1)
+    y = gamma * eig.w
+    rest = 0.5 * (y + torch.log1p(gamma * eig.w_inv)).sum(-1)
+    s = gamma + eta * eig.lam
+    slope = 0.5 * gamma.squeeze(-1) * (x.square() / s).sum(-1)
+    low = log_eta <= -math.log(2.0)
+    return torch.where(low, c, eig.c1 - rest), torch.where(low, eig.c1 - c, rest), slope
+
+
+def _cov_root(
+    log_lam: Tensor, c1: Tensor, target: Tensor, eta_lo: Tensor, inside: Tensor
+) -> tuple[Tensor, Tensor]:
+    r"""Root :math:`\eta^*\in[\eta_{lo}, 1)` of :math:`c(\eta) = t` where ``inside``. No autograd.
+
+    Newton in :math:`u = \log\frac{\eta}{1-\eta}` on
+    :math:`\log\frac{c}{c(1) - c} = \log\frac{t}{c(1) - t}`, which is close to linear in u at
+    both ends (:math:`c \approx c''(0)\eta^2/2` near 0; :math:`c(1) - c \approx c'(1)(1-\eta)`).
+    The lower end is the larger of :math:`\eta_{lo}` and :math:`\sqrt{4t/Q}`,
+    :math:`Q = \sum_j (e^{|\log\lambda_j|} - 1)^2`, since :math:`x - \log(1+x) \le
+    x^2/(2\min(1, 1+x)^2)` gives :math:`c(\eta) \le \eta^2 Q/4`.
+
+    Args:
+        log_lam: :math:`\log\lambda_j` ``[..., d]``.
+        c1: :math:`c(1) = r + e`.
+        target: t, with :math:`c(\eta_{lo}) \le t < c(1)` where ``inside``.
+        eta_lo: the closed-form :math:`\eta_p`.
+        inside: rows to solve; the others get :math:`\eta_{lo}`.
+
+    Returns:
+        ``(log_eta, log_gamma)``: :math:`\log\eta^*` and :math:`\log(1-\eta^*)`.
+    """
+    tiny = torch.finfo(log_lam.dtype).tiny
+    big = -_log_floor(log_lam.dtype)
+    eig = _eigen(log_lam, c1)
+    eta_lo = eta_lo.clamp(tiny, 1.0)
+    u_p = eta_lo.log() - (1.0 - eta_lo).clamp_min(tiny).log()
+    q = torch.expm1(log_lam.abs()).square().sum(-1)
+    log_eta2 = (0.5 * ((4.0 * target).clamp_min(tiny).log() - q.log())).clamp_max(-math.log(2.0))
+    u_2 = log_eta2 - torch.log1p(-log_eta2.exp())
+    lo = torch.maximum(u_p, u_2).clamp(-big, big)
+    log_ratio = target.clamp_min(tiny).log() - (c1 - target).clamp_min(tiny).log()
+
+    def fn(u: Tensor) -> tuple[Tensor, Tensor]:
+        c, rest, slope = _cov_terms(F.logsigmoid(u), F.logsigmoid(-u), eig)
+        c, rest = c.clamp_min(tiny), rest.clamp_min(tiny)
+        return c.log() - rest.log() - log_ratio, slope * (1.0 / c + 1.0 / rest)
+
+    u = _bracketed_newton(fn, lo, torch.full_like(lo, big), _steps("gaussian", log_lam.dtype))
+    u = torch.where(inside, u, lo)
+    return F.logsigmoid(u), F.logsigmoid(-u)
+
+
+def _cov_correction(
+    log_eta: Tensor, log_gamma: Tensor, log_lam: Tensor, inside: Tensor
+) -> tuple[Tensor, Tensor]:
+    r"""At :math:`\eta`: :math:`\partial\log s_j/\partial\eta = (\lambda_j - 1)/s_j` and
+    :math:`c'(\eta)` (1 where not ``inside``, or not positive). No autograd."""
+    eta = log_eta.exp().unsqueeze(-1)
+    a = torch.exp(log_eta.unsqueeze(-1) + log_lam)
+    s = a + log_gamma.exp().unsqueeze(-1)
+    dlog = (a - eta) / (eta * s)
+    dc = 0.5 * ((a - eta) * dlog).sum(-1)
+    return dlog, torch.where(inside & (dc > 0), dc, torch.ones_like(dc))
+
+
+def _safe_delta(delta: Tensor, log_eta: Tensor, log_gamma: Tensor, inside: Tensor) -> Tensor:
+    r"""The Newton correction where ``inside`` and small, :math:`|\delta| \le 10^{-3}\eta(1-\eta)`
+    (a converged root gives rounding-level values); 0 elsewhere, so that an unconverged root
+    (which the fixed step count does not produce on the tested range) is never extrapolated."""
+    with torch.no_grad():
+        scale = 1e-3 * torch.exp(log_eta + log_gamma)
+    return torch.where(inside & (delta.abs() <= scale), delta, torch.zeros_like(delta))
+
+
+def _mean_step(
+    mean: Tensor, q_mean: Tensor, m: Tensor, cov_kl: Tensor, eps: Tensor, move: Tensor
+) -> Tensor:
+    """The mean step of Sec. 3 where ``move``: m' = eps - cov_kl (as in :mod:`.kl`)."""
+    t1 = eps - cov_kl
+    m_safe = torch.where(move, m, torch.ones_like(m))
+    ratio = (t1 / m_safe).clamp(torch.finfo(m.dtype).tiny, 1.0)
+    eta1 = torch.where(move, ratio.sqrt(), torch.ones_like(m))
+    return q_mean + eta1.unsqueeze(-1) * (mean - q_mean)
+
+
+def dampen_exact_diag(
+    mean: Tensor,
+    log_std: Tensor,
+    q_mean: Tensor,
+    q_log_std: Tensor,
+    eps: Tensor,
+    eta2_rule: Eta2Rule,
+) -> tuple[Tensor, Tensor]:
+    r"""KL step of Sec. 3 for diagonal Gaussians, on the boundary :math:`\mathrm{KL} = \epsilon`.
+
+    The closed form of ``eta2_rule`` where it moves the mean, else the covariance interpolation
+    :math:`\eta^*` with :math:`c(\eta^*) = \epsilon - m` (see the module docstring), with
+    :math:`\lambda_j = \sigma_j^2/\sigma_{q,j}^2`.
+
+    Args:
+        mean: mean after the entropy step ``[..., d]``.
+        log_std: log-std after the entropy step ``[..., d]``.
+        q_mean: ``[..., d]``.
+        q_log_std: ``[..., d]``.
+        eps: the KL bound (tensor).
+        eta2_rule: the closed-form interpolation ``(m, r, e, eps, active) -> eta2``.
+
+    Returns:
+        ``(mean, std)``.
+    """
+    m, r, e = kl_parts_log_std(mean, log_std, q_mean, q_log_std)
+    active = (m + r + e) > eps
+    eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
+    eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5)).unsqueeze(-1)
+    rho = log_std - q_log_std
+    log_mix = logaddexp(torch.log1p(-eta2_s), eta2_s.log() + 2.0 * rho)
+    closed_log_std = torch.where(active.unsqueeze(-1), q_log_std + 0.5 * log_mix, log_std)
+    _, r2, e2 = kl_parts_log_std(mean, closed_log_std, q_mean, q_log_std)
+    cov_kl = r2 + e2
+    move = active & (m > eps - cov_kl)
+    inside = active & ~move
+    target = eps - m
+    with torch.no_grad():
+        log_lam = 2.0 * rho
+        log_eta, log_gamma = _cov_root(log_lam, r + e, target, eta2, inside)
+        dlog, dc = _cov_correction(log_eta, log_gamma, log_lam, inside)
+    # at the detached root, one differentiable Newton correction (value ~0, exact 1st derivative)
+    a = torch.exp(log_eta.unsqueeze(-1) + 2.0 * rho)
+    log_s = (a + log_gamma.exp().unsqueeze(-1)).log()
+    c_star = 0.5 * (a - log_eta.exp().unsqueeze(-1) - log_s).sum(-1)
+    delta = _safe_delta(-(c_star - target) / dc, log_eta, log_gamma, inside)
+    exact_log_std = q_log_std + 0.5 * (log_s + delta.unsqueeze(-1) * dlog)
+    new_log_std = torch.where(inside.unsqueeze(-1), exact_log_std, closed_log_std)
+    new_mean = _mean_step(mean, q_mean, m, cov_kl, eps, move)
+    return new_mean, new_log_std.exp()
+
+
+def dampen_exact_full(
+    mean: Tensor,
+    scale_tril: Tensor,
+    log_diag: Tensor,
+    q_mean: Tensor,
+    q_scale_tril: Tensor,
+    eps: Tensor,
+    eta2_rule: Eta2Rule,
+) -> tuple[Tensor, Tensor]:
+    r"""KL step of Sec. 3 for full covariances, on the boundary :math:`\mathrm{KL} = \epsilon`.
+
+    As :func:`dampen_exact_diag`, with :math:`\lambda_j = \sigma_j(M)^2` (singular values of
+    :math:`M = A_q^{-1}A`, computed without autograd) for the root, and the differentiable
+    Cholesky factor L of :math:`(1-\eta)I + \eta MM^T` from the QR decomposition of
+    :math:`[\sqrt{1-\eta}\,I;\ \sqrt{\eta}M^T]` (as the closed form). The correction uses
+    :math:`\partial L/\partial\eta = L\,\Phi(L^{-1}(MM^T - I)L^{-T})` (:math:`\Phi`: strictly
+    lower triangle plus half the diagonal), from two triangular solves.
+
+    Args:
+        mean: ``[..., d]``.
+        scale_tril: Cholesky factor after the entropy step ``[..., d, d]``.
+        log_diag: the log of its diagonal ``[..., d]``.
+        q_mean: ``[..., d]``.
+        q_scale_tril: ``[..., d, d]``.
+        eps: the KL bound (tensor).
+        eta2_rule: the closed-form interpolation ``(m, r, e, eps, active) -> eta2``.
+
+    Returns:
+        ``(mean, scale_tril)``.
+    """
+    d = mean.shape[-1]
+    batch = torch.broadcast_shapes(
+        mean.shape[:-1], q_mean.shape[:-1], scale_tril.shape[:-2], q_scale_tril.shape[:-2]
+    )
+    q_tril = q_scale_tril.expand(*batch, d, d)
+    diff = (mean - q_mean).expand(*batch, d)
+    z = torch.linalg.solve_triangular(q_tril, diff.unsqueeze(-1), upper=False)
+    m = 0.5 * z.square().sum((-2, -1))
+    rel = torch.linalg.solve_triangular(q_tril, scale_tril.expand(*batch, d, d), upper=False)
+    r = 0.5 * (rel.square().sum((-2, -1)) - d)
+    q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log().sum(-1)
+    e = (q_log_diag - log_diag.sum(-1)).expand(batch)
+    active = (m + r + e) > eps
+    eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
+    eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5))
+    target = eps - m
+    with torch.no_grad():
+        # the root in float64 (also for float32 inputs): sigma_min(M) has an absolute error of
+        # ~eps * sigma_max, which float32 cannot afford for ill-conditioned M
+        wide = torch.promote_types(mean.dtype, torch.float64)
+        rel64, c1, t64, eta64 = (t.detach().to(wide) for t in (rel, r + e, target, eta2_s))
+        log_lam = 2.0 * torch.linalg.svdvals(rel64).clamp_min(torch.finfo(wide).tiny).log()
+        eig = _eigen(log_lam, c1)
+        c_p, _, _ = _cov_terms(eta64.log(), torch.log1p(-eta64), eig)
+        inside = active & (c_p <= t64)
+        log_eta, log_gamma = _cov_root(log_lam, c1, t64, eta2.detach().to(wide), inside)
+        _, dc = _cov_correction(log_eta, log_gamma, log_lam, inside)
+        log_eta, log_gamma, dc = (t.to(mean.dtype) for t in (log_eta, log_gamma, dc))
+    sqrt_eta = torch.where(inside, torch.exp(0.5 * log_eta), torch.sqrt(eta2_s))
+    sqrt_gamma = torch.where(inside, torch.exp(0.5 * log_gamma), torch.sqrt(1.0 - eta2_s))
+    eye = torch.eye(d, dtype=mean.dtype, device=mean.device).expand(*batch, d, d)
+    stacked = torch.cat(
+        [sqrt_gamma[..., None, None] * eye, sqrt_eta[..., None, None] * rel.transpose(-2, -1)],
+        dim=-2,
+    )
+    upper = torch.linalg.qr(stacked, mode="reduced").R
+    sign = torch.where(torch.diagonal(upper, dim1=-2, dim2=-1) < 0, -1.0, 1.0).to(mean.dtype)
+    inner = (sign.unsqueeze(-1) * upper).transpose(-2, -1)
+    cov_kl = 0.5 * (inner.square().sum((-2, -1)) - d)
+    cov_kl = cov_kl - torch.diagonal(inner, dim1=-2, dim2=-1).abs().log().sum(-1)
+    with torch.no_grad():
+        low = inner.detach()
+        x = torch.linalg.solve_triangular(low, rel.detach(), upper=False)
+        y = torch.linalg.solve_triangular(low, eye, upper=False)
+        sym = x @ x.transpose(-2, -1) - y @ y.transpose(-2, -1)
+        phi = torch.tril(sym, -1) + 0.5 * torch.diag_embed(torch.diagonal(sym, dim1=-2, dim2=-1))
+        dl_deta = torch.where(inside[..., None, None], low @ phi, torch.zeros_like(low))
+    delta = _safe_delta(-(cov_kl - target) / dc, log_eta, log_gamma, inside)
+    inner = inner + delta[..., None, None] * dl_deta
+    new_tril = torch.where(active[..., None, None], q_tril @ inner, scale_tril.expand(*batch, d, d))
+    move = active & ~inside & (m > eps - cov_kl)
+    new_mean = _mean_step(mean.expand(*batch, d), q_mean, m, cov_kl, eps, move)
+    return new_mean, new_tril
