@@ -445,21 +445,28 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             f"mean ± std over seeds), {cfg.total_timesteps} steps"
         ),
     )
-    active_rows = []
+    gap_rows = []
     for algo in [a for a in algos if a.endswith("-Inq")]:
         row = [algo]
         for env in envs:
-            shares = [
-                float(np.mean(np.asarray(r["active_fraction"], dtype=float) > 0.0))
-                for _, r in by_key.get((env, algo), [])
-                if "active_fraction" in r
-            ]
-            row.append(f"{np.mean(shares):.2f}" if shares else "n/a")
-        active_rows.append(row)
-    if active_rows:
-        text += "\n" + markdown_table(
-            ["bound active in (share of iterations, mean over seeds)", *envs], active_rows
+            gaps, steps = [], []
+            for _, r in by_key.get((env, algo), []):
+                entropy = np.asarray(r["entropy"], dtype=float)
+                bound = np.asarray(r["min_entropy"], dtype=float)
+                half = len(bound) // 2
+                gaps.append(float(np.nanmean((entropy - bound)[half:])))
+                steps.append(float(bound[0] - bound[-1]) / max(len(bound) - 1, 1))
+            row.append(f"{np.mean(gaps):.3f} ({np.mean(steps):.3f})" if gaps else "n/a")
+        gap_rows.append(row)
+    if gap_rows:
+        text += (
+            "\nPolicy entropy minus the bound in force, mean over the second half of the "
+            "iterations and the seeds, in nats (in brackets: the step by which the bound falls "
+            "per iteration). The bound of iteration k is set before its rollout; a gap of about "
+            "one step means the update after the previous rollout ended on that rollout's "
+            "bound, i.e. the constraint binds.\n\n"
         )
+        text += markdown_table(["entropy - bound (step)", *envs], gap_rows)
         with open(outdir / "appendix_b.md", "w", encoding="utf-8") as f:
             f.write(text)
     print(text)
