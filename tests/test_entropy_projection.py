@@ -2,11 +2,12 @@
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from torch.distributions import MultivariateNormal
 
 from projection_layers import GaussianEntropyProjection
+from projection_layers import entropy as entropy_mod
 from projection_layers import functional as PF
 
 dtypes = st.sampled_from([torch.float32, torch.float64])
@@ -24,7 +25,11 @@ def test_prop1_hits_entropy_exactly_and_prop2_bounds_it(d, seed, scale, c_per_di
     # a target entropy per dimension of +-20 keeps the std representable in float32 (log std < 88)
     c = c_per_dim * d
     gen = torch.Generator().manual_seed(seed)
-    lam = (torch.randn(16, d, generator=gen, dtype=torch.float64) * scale).to(dtype)
+    lam64 = torch.randn(16, d, generator=gen, dtype=torch.float64) * scale
+    if dtype == torch.float32:  # the projected std itself must be representable (log std < 88)
+        assume(entropy_mod.projected_log_std(lam64, c, True).abs().max() < 80)
+        assume(entropy_mod.projected_log_std(lam64, c).abs().max() < 80)
+    lam = lam64.to(dtype)
     tol = 1e-9 * max(1, abs(c)) if dtype == torch.float64 else 2e-4 * max(1, abs(c)) + d * 2e-6
     eq = PF.entropy_projection_diag(lam, c, equality=True)
     ineq = PF.entropy_projection_diag(lam, c)
