@@ -2,9 +2,9 @@
 # 11 seeds (experiments/fig2.py).
 #   python -m experiments configs/fig2.yaml --workers 2
 # BitFlip with 4 bits and 40-step episodes: optimal return 115 (five right-to-left cycles, exact
-# DP in rl/envs/bitflip.py). 55 runs of 40960 steps (20 policy iterations of 2048 steps): with
-# 2 workers on the shared 2-core machine (4 other experiment workers running) this took ~30 min;
-# the curves are still rising at the end (81920 steps reach ~80 of 115 for PPO/TRPO).
+# DP in rl/envs/bitflip.py). 55 runs of 40960 steps (20 policy iterations of 2048 steps): 22 min
+# with 2 workers on the shared 2-core machine (while 4 other experiment workers ran). The curves
+# still rise at the end (a 40-iteration pilot, seed 0, reached ~80 for PPO and TRPO).
 # Hyper-parameters: SB3 / sb3-contrib defaults, except 8 environments x 256 steps per iteration
 # (same 2048-step batch as the default 1 x 2048, batched rollouts).
 experiment: fig2

@@ -9,9 +9,15 @@ and its per-iteration metrics. Steps/s are by process CPU time (one torch thread
 the work done; on a shared machine wall time mostly measures the other processes), with the
 wall-clock ratio beside it.
 
+By default the Inq variants use their default schedule (the bound falls from about the initial
+policy's entropy, so early updates hit it); ``--inactive`` sets a bound below every entropy
+(``entropy_start = entropy_end = -50``, the policy then only checks it), which isolates the fixed
+cost of the wrapper from the cost of the projection layer itself.
+
 Usage::
 
     python -m experiments.bench_sb3 [--steps 10000] [--reps 3] [--envs CartPole-v1 Pendulum-v1]
+                                    [--inactive]
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ def _factories(name: str) -> tuple[Callable[..., object], Callable[..., object]]
 
 
 def time_learn(
-    algo_cls: Callable[..., object], env_id: str, steps: int, seed: int
+    algo_cls: Callable[..., object], env_id: str, steps: int, seed: int, **kwargs: object
 ) -> tuple[float, float]:
     """CPU and wall seconds spent in ``algo_cls("MlpPolicy", env_id, seed=seed).learn(steps)``.
 
@@ -47,11 +53,12 @@ def time_learn(
         env_id: a gymnasium id.
         steps: total timesteps.
         seed: seed of the algorithm.
+        **kwargs: extra keyword arguments of ``algo_cls``.
 
     Returns:
         ``(cpu_seconds, wall_seconds)`` of ``learn``.
     """
-    model = algo_cls("MlpPolicy", env_id, seed=seed, device="cpu")
+    model = algo_cls("MlpPolicy", env_id, seed=seed, device="cpu", **kwargs)
     cpu, wall = time.process_time(), time.perf_counter()
     model.learn(steps)  # type: ignore[attr-defined]
     return time.process_time() - cpu, time.perf_counter() - wall
@@ -72,6 +79,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     parser.add_argument("--envs", nargs="+", default=["CartPole-v1", "Pendulum-v1"])
     parser.add_argument("--pairs", nargs="+", default=list(PAIRS), choices=PAIRS)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--inactive", action="store_true", help="Inq with a bound below every entropy (-50 nats)"
+    )
     args = parser.parse_args(argv)
     if args.steps < 1 or args.reps < 1:
         parser.error("--steps and --reps must be >= 1")
@@ -81,8 +91,10 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         f"machine: {platform.machine()} {platform.processor() or ''} "
         f"cpus={os.cpu_count()} load1={os.getloadavg()[0]:.2f} | python {platform.python_version()}"
         f" torch {torch.__version__} | torch threads 1 | DummyVecEnv(1) | {args.steps} steps | "
-        f"{args.reps} reps, order alternated"
+        f"{args.reps} reps, order alternated | Inq bound: "
+        f"{'inactive (-50)' if args.inactive else 'default schedule'}"
     )
+    inq_kwargs = {"entropy_start": -50.0, "entropy_end": -50.0} if args.inactive else {}
     rows = []
     for env_id in args.envs:
         for pair in args.pairs:
@@ -90,9 +102,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
             base_t: list[tuple[float, float]] = []
             inq_t: list[tuple[float, float]] = []
             for rep in range(args.reps):
-                order = [(base_cls, base_t), (inq_cls, inq_t)]
-                for cls, out in order if rep % 2 == 0 else order[::-1]:
-                    out.append(time_learn(cls, env_id, args.steps, args.seed + rep))
+                order = [(base_cls, base_t, {}), (inq_cls, inq_t, inq_kwargs)]
+                for cls, out, kw in order if rep % 2 == 0 else order[::-1]:
+                    out.append(time_learn(cls, env_id, args.steps, args.seed + rep, **kw))
             ratios = [b[0] / i[0] for b, i in zip(base_t, inq_t, strict=True)]
             wall_ratios = [b[1] / i[1] for b, i in zip(base_t, inq_t, strict=True)]
             ratio = statistics.median(ratios)

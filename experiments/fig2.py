@@ -15,7 +15,7 @@ Hyper-parameters: SB3's and sb3-contrib's defaults (PPO: ``lr 3e-4, batch 64, 10
 clip 0.2``; TRPO: ``lr 1e-3 (critic), batch 128, target_kl 0.01, 10 critic updates, 15 CG
 steps``; both ``gamma 0.99, gae_lambda 0.95``, 64x64 tanh networks), except that the 2048 steps
 of an iteration come from ``n_envs = 8`` environments x ``n_steps = 256`` instead of 1 x 2048:
-the same data per update, but batched rollouts, about twice the steps/s on the 2-core machine.
+the same data per update, with one policy forward pass per 8 environment steps in the rollouts.
 No observation or reward normalisation.
 
 One run per (variant, seed). The return of an iteration is the mean undiscounted return of the

@@ -210,11 +210,6 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
             self.action_projection = SoftmaxEntropyProjection(float(min_entropy))
         self.action_projection.to(self.device)
 
-    @property
-    def is_discrete(self) -> bool:
-        """Whether the actions are ``Discrete`` (soft-max projection) rather than ``Box``."""
-        return isinstance(self.action_dist, CategoricalDistribution)
-
     def _check_min_entropy(self, value: Any) -> None:
         try:
             value = float(value)
@@ -233,7 +228,7 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
     @property
     def min_entropy(self) -> float:
         r"""The bound :math:`\beta` in force (nats), stored in a float64 buffer."""
-        return float(self.action_projection._min_entropy)
+        return float(self.action_projection.min_entropy)
 
     @min_entropy.setter
     def min_entropy(self, value: float) -> None:
@@ -261,7 +256,7 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
             ``Normal`` (projected std).
         """
         out = self.action_net(latent_pi)
-        beta = float(self.action_projection._min_entropy)
+        beta = float(self.action_projection.min_entropy)
         if isinstance(self.action_dist, CategoricalDistribution):
             logits = out
             if beta > 0.0:  # every soft-max distribution has entropy >= 0

@@ -5,7 +5,13 @@ import numpy as np
 import pytest
 
 import rl.envs  # noqa: F401  (registers BitFlip-v0)
-from rl.envs.bitflip import BitFlipEnv, bitflip_reward, cycle_return, optimal_return
+from rl.envs.bitflip import (
+    BitFlipEnv,
+    bitflip_reward,
+    cycle_return,
+    optimal_return,
+    uniform_return,
+)
 
 
 def _brute_force(n_bits, horizon, gamma=1.0):
@@ -29,6 +35,17 @@ def test_dp_matches_brute_force(n_bits, horizon, gamma):
     )
 
 
+@pytest.mark.parametrize("n_bits,horizon", [(2, 6), (3, 5), (4, 4)])
+def test_uniform_return_matches_enumeration(n_bits, horizon):
+    total = 0.0
+    for actions in itertools.product(range(n_bits), repeat=horizon):
+        state = 0
+        for a in actions:
+            state, r = bitflip_reward(state, a)
+            total += r
+    assert uniform_return(n_bits, horizon) == pytest.approx(total / n_bits**horizon)
+
+
 def test_right_to_left_cycle_is_optimal_on_full_cycles():
     for n in range(1, 9):
         for cycles in range(1, 5):
@@ -46,6 +63,7 @@ def test_default_optimal_return_quoted_in_docstring():
     env = BitFlipEnv()
     assert (env.n_bits, env.max_steps) == (4, 40)
     assert optimal_return(env.n_bits, env.max_steps) == 115.0
+    assert uniform_return(env.n_bits, env.max_steps) == pytest.approx(-13.125, abs=1e-9)
 
 
 def test_rewards_and_observations():

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from rl.envs.bitflip import BitFlipEnv, cycle_return, optimal_return
+from rl.envs.bitflip import BitFlipEnv, cycle_return, optimal_return, uniform_return
 
-__all__ = ["BitFlipEnv", "cycle_return", "optimal_return"]
+__all__ = ["BitFlipEnv", "cycle_return", "optimal_return", "uniform_return"]
 
 if "BitFlip-v0" not in gym.registry:
     gym.register(id="BitFlip-v0", entry_point="rl.envs.bitflip:BitFlipEnv")

@@ -19,15 +19,16 @@ from the lowest to the highest and then clears them in the same order. One such 
 **115.0**, five full cycles of 23, which is what the right-to-left cycle gets. The DP agrees with
 the paper whenever ``max_steps`` is a multiple of ``2 n_bits`` (checked for ``n_bits <= 8`` and up
 to four cycles in ``tests/test_bitflip.py``); for other horizons a truncated cycle is not optimal
-(e.g. ``n_bits=4``, 44 steps: DP 122.0, cycle 89.0). With discounting the cycle stays optimal for
-``gamma`` close to 1 (0.95, 0.99), but for ``gamma = 0.9`` and ``n_bits >= 4`` the discounted
-optimum leaves one bit out (``0, 1, 3`` for ``n_bits = 4``).
+(e.g. ``n_bits=4``, 44 steps: DP 122.0, cycle 89.0). With discounting (infinite horizon, value
+iteration, not part of the tests) the cycle stays optimal for ``gamma`` = 0.95 and 0.99 (SB3's
+default), but for ``gamma = 0.9`` and ``n_bits >= 4`` the optimum leaves one bit out (``0, 1, 3``
+for ``n_bits = 4``).
 
-The default ``n_bits=4`` keeps the task learnable within the Fig. 2 budget (about 50 policy
-iterations of 2048 steps): the greedy policy (flip bit 0 on and off, return 0) is a strong local
-optimum, and every intermediate cycle over the lowest ``k`` bits returns more (per ``2 k``
-steps: 1, 6, 23 for ``k = 2, 3, 4``), so sustained exploration pays. ``max_steps=40`` holds five
-full cycles.
+The default ``n_bits=4`` keeps the task learnable within the Fig. 2 budget (20 policy iterations
+of 2048 steps): the uniform policy's expected return is negative (-13.1, :func:`uniform_return`),
+the greedy policy (flip bit 0 on and off) returns 0, and every cycle over the lowest ``k`` bits
+returns more per ``2 k`` steps (1, 6, 23 for ``k = 2, 3, 4``), so exploration keeps paying.
+``max_steps=40`` holds five full cycles.
 """
 
 from __future__ import annotations
@@ -93,6 +94,34 @@ def optimal_return(n_bits: int, horizon: int, gamma: float = 1.0) -> float:
         value = np.max(
             np.stack([r + gamma * value[nxt] for r, nxt in zip(rewards, nexts, strict=True)]),
             axis=0,
+        )
+    return float(value[0])
+
+
+def uniform_return(n_bits: int, horizon: int) -> float:
+    """Expected undiscounted return of the uniformly random policy from the all-zero state.
+
+    Policy evaluation by the same backward recursion as :func:`optimal_return`, with the mean
+    over actions instead of the max.
+
+    Args:
+        n_bits: number of bits, in [1, 20].
+        horizon: number of steps, >= 1.
+
+    Returns:
+        ``E[sum_t r_t]`` under uniform actions.
+    """
+    _check_n_bits(n_bits)
+    if n_bits > 20:
+        raise ValueError(f"n_bits must be in [1, 20] for the DP, got {n_bits}")
+    _check_horizon("horizon", horizon)
+    states = np.arange(1 << n_bits, dtype=np.int64)
+    nexts = [states ^ (1 << a) for a in range(n_bits)]
+    rewards = [np.where(nxt > states, -nxt, states).astype(np.float64) for nxt in nexts]
+    value = np.zeros(1 << n_bits)
+    for _ in range(horizon):
+        value = np.mean(
+            np.stack([r + value[nxt] for r, nxt in zip(rewards, nexts, strict=True)]), axis=0
         )
     return float(value[0])
 
