@@ -1,0 +1,6 @@
+# Seconds-long variant of configs/appendix_a.yaml (used by tests/test_appendix_a.py).
+experiment: appendix_a
+runs: 4
+batch: 2
+iterations: 300
+curve_every: 50
