@@ -67,6 +67,8 @@ class Config:
         bonus_ent_coef: ``ent_coef`` of ``PPO-BonusEnt``, > 0.
         entropy_start: first bound of the ``-Inq`` variants (nats); ``None``: ``0.99 log n``.
         entropy_end: last bound of the ``-Inq`` variants (nats); ``None``: 0.
+        exact: the ``-Inq`` variants use the exact-boundary soft-max projection
+            (``policy_kwargs={"exact": True}``) instead of the closed form of Sec. 6.
         final_window: iterations averaged for the final return of a run, >= 1.
     """
 
@@ -81,6 +83,7 @@ class Config:
     bonus_ent_coef: float = 0.01
     entropy_start: float | None = None
     entropy_end: float | None = None
+    exact: bool = False
     final_window: int = 5
 
     def __post_init__(self) -> None:
@@ -126,6 +129,8 @@ def _run_settings(cfg: Config, algo: str) -> dict[str, Any]:
     }
     if algo.endswith("-Inq"):
         settings["entropy"] = [cfg.entropy_start, cfg.entropy_end]
+        if cfg.exact:  # only then, so that earlier results keep their ids and params
+            settings["exact"] = True
     return settings
 
 
@@ -174,6 +179,8 @@ def make_model(cfg: Config, algo: str, seed: int) -> Any:
     kwargs = algo_kwargs(cfg, algo)
     if algo.endswith("-Inq"):  # None: the defaults of PPOInq/TRPOInq, 0.99 log n and 0
         kwargs.update(entropy_start=cfg.entropy_start, entropy_end=cfg.entropy_end)
+        if cfg.exact:
+            kwargs["policy_kwargs"] = {**kwargs.get("policy_kwargs", {}), "exact": True}
     cls = {"TRPO": TRPO, "TRPO-Inq": rl.TRPOInq, "PPO": PPO, "PPO-Inq": rl.PPOInq}.get(algo, PPO)
     return cls("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **kwargs)
 

@@ -168,6 +168,10 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
         min_entropy: the bound :math:`\beta` in nats (entropy of the whole action distribution);
             ``None`` uses :func:`default_entropy_end`. For ``Discrete(n)`` it must be
             :math:`\le \log n`.
+        exact: ``Discrete`` only: mix with the uniform distribution so that the entropy lands
+            exactly on the bound where it is active (``SoftmaxEntropyProjection(exact=True)``)
+            instead of the closed form of Sec. 6, which lands inside. (For ``Box`` Prop. 2 is
+            already on the boundary; the flag changes nothing there.)
         **kwargs: keyword arguments of ``ActorCriticPolicy`` (``net_arch``, ``activation_fn``,
             ``ortho_init``, ``log_std_init``, ...); ``use_sde=True`` (and hence
             ``squash_output=True``) is rejected.
@@ -185,6 +189,7 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
         lr_schedule: Any,
         *,
         min_entropy: float | None = None,
+        exact: bool = False,
         **kwargs: Any,
     ) -> None:
         if kwargs.get("use_sde", False):
@@ -207,7 +212,8 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
             self.action_dist = ProjectedDiagGaussianDistribution(self.action_dist.action_dim)
             self.action_projection = GaussianEntropyProjection(float(min_entropy))
         else:
-            self.action_projection = SoftmaxEntropyProjection(float(min_entropy))
+            self.action_projection = SoftmaxEntropyProjection(float(min_entropy), exact=exact)
+        self.exact = bool(exact)
         self.action_projection.to(self.device)
 
     def _check_min_entropy(self, value: Any) -> None:
@@ -238,6 +244,7 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data["min_entropy"] = self.min_entropy
+        data["exact"] = self.exact
         return data
 
     def _get_action_dist_from_latent(self, latent_pi: th.Tensor) -> Distribution:

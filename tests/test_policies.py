@@ -219,3 +219,23 @@ def test_predict_on_real_env():
     obs, _ = env.reset(seed=0)
     action, _ = policy.predict(obs)
     assert env.action_space.contains(int(action))
+
+
+@pytest.mark.parametrize("beta", [0.2, 0.8, 1.3])
+def test_exact_option_lands_on_the_bound_where_active(beta):
+    closed = make(DISCRETE, beta)
+    exact = make(DISCRETE, beta, exact=True)
+    for policy in (closed, exact):
+        sharpen(policy)
+    obs = obs_batch()
+    stats = exact.entropy_stats(obs)
+    active = stats["active"]
+    assert active.any()
+    ent_exact = exact.get_distribution(obs).entropy()
+    ent_closed = closed.get_distribution(obs).entropy()
+    torch.testing.assert_close(
+        ent_exact[active], torch.full_like(ent_exact[active], beta), atol=1e-5, rtol=0
+    )
+    assert (ent_closed[active] > beta + 1e-4).any()  # the closed form lands inside
+    torch.testing.assert_close(ent_exact[~active], ent_closed[~active])
+    assert exact._get_constructor_parameters()["exact"] is True
