@@ -215,6 +215,28 @@ class _BoundaryMixture(torch.autograd.Function):
         out, v, log_r = output
         ctx.mark_non_differentiable(log_r)
         ctx.save_for_backward(logits, beta, out, v, log_r)
+        ctx.save_for_forward(logits, beta, out, v, log_r)
+
+    @staticmethod
+    def jvp(ctx, t_logits: Tensor, t_beta: Tensor | None):
+        """Forward mode (``torch.func.jacfwd``, ``hessian``): the same derivatives."""
+        _, beta, out, v, log_r = ctx.saved_tensors
+        n = log_r.shape[-1]
+        tiny = torch.finfo(log_r.dtype).tiny
+        r = log_r.exp()
+        active = (-torch.linalg.vecdot(r, log_r) < beta).unsqueeze(-1)
+        alpha = v.exp().unsqueeze(-1)
+        inv_p = torch.exp(-out)
+        r_c = r - 1.0 / n
+        t_log_r = t_logits - torch.linalg.vecdot(r, t_logits).unsqueeze(-1)
+        df_dv = -alpha * torch.linalg.vecdot(out + 1.0, r_c).unsqueeze(-1)
+        df_dv = torch.where(active & (df_dv < -tiny), df_dv, -torch.ones_like(df_dv))
+        d_f = -torch.linalg.vecdot((out + 1.0) * alpha * r, t_log_r).unsqueeze(-1)
+        if t_beta is not None:
+            d_f = d_f - t_beta.unsqueeze(-1)
+        t_v = torch.where(active, -d_f / df_dv, torch.zeros_like(d_f))
+        t_out = torch.where(active, alpha * inv_p * (r * t_log_r + r_c * t_v), t_log_r)
+        return t_out, t_v.squeeze(-1), None
 
     @staticmethod
     def backward(ctx, g_out: Tensor, g_v: Tensor, _g_log_r: Tensor):

@@ -107,6 +107,28 @@ def test_softmax_gradcheck_and_gradgradcheck_float64():
     assert torch.autograd.gradgradcheck(g, (logits, beta))
 
 
+def test_softmax_forward_mode_matches_reverse_mode():
+    gen = torch.Generator().manual_seed(2)
+    z = torch.randn(5, generator=gen, dtype=torch.float64) * 3
+    w = torch.randn(5, generator=gen, dtype=torch.float64)
+    beta = torch.tensor(1.3, dtype=torch.float64)
+    assert PF.softmax_entropy(z) < beta  # the bound is active
+
+    def proj(z, b):
+        return PF.softmax_entropy_projection(z, b, exact=True)
+
+    def objective(z):
+        return (proj(z, beta).exp() * w).sum()
+
+    jac_rev = torch.autograd.functional.jacobian(proj, (z, beta))
+    jac_fwd = torch.func.jacfwd(proj, argnums=(0, 1))(z, beta)
+    for a, b in zip(jac_fwd, jac_rev, strict=True):
+        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(
+        torch.func.hessian(objective)(z), torch.autograd.functional.hessian(objective, z)
+    )
+
+
 def test_softmax_module_vmap_and_optimisation():
     gen = torch.Generator().manual_seed(1)
     logits = torch.randn(6, 4, generator=gen) * 5
