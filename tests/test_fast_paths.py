@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from projection_layers import entropy as entropy_mod
-from projection_layers import softmax as softmax_mod
 from projection_layers import functional as PF
+from projection_layers import softmax as softmax_mod
 
 
 def _grad(fn, x, g):
