@@ -132,12 +132,17 @@ def _bracketed_newton(
     v = lo
     for _ in range(steps):
         val, slope = fn(v)
-        right = ~(val <= 0)
-        lo = torch.where(right, lo, v)
-        hi = torch.where(right, v, hi)
+        # selections as m * a + (1 - m) * b with 0/1 float masks (exact, since the operands are
+        # finite: the Newton step is sanitised first); torch.where on bool masks is ~30x slower
+        # than this arithmetic on CPU
+        left = (torch.nan_to_num(val, nan=1.0) <= 0).to(v.dtype)
+        right = 1.0 - left
+        lo = torch.addcmul(lo * right, left, v)
+        hi = torch.addcmul(hi * left, right, v)
         newton = v - val / slope
-        ok = torch.isfinite(newton) & (newton >= lo) & (newton <= hi)
-        v = torch.where(ok, newton, 0.5 * (lo + hi))
+        ok = ((newton >= lo) & (newton <= hi)).to(v.dtype)
+        newton = torch.nan_to_num(newton, nan=0.0, posinf=0.0, neginf=0.0)
+        v = torch.addcmul((0.5 * (lo + hi)) * (1.0 - ok), ok, newton)
     return v
 
 
@@ -300,7 +305,7 @@ def _eigen(log_lam: Tensor, c1: Tensor) -> _Eigen:
         log_lam.exp().clamp_max(top),
         torch.expm1(log_lam).clamp_max(top),
         torch.expm1(-log_lam).clamp_max(top),
-        c1,
+        torch.nan_to_num(c1, nan=top, posinf=top),
     )
 
 
@@ -317,13 +322,19 @@ def _cov_terms(log_eta: Tensor, log_gamma: Tensor, eig: _Eigen) -> tuple[Tensor,
     """
     eta, gamma = log_eta.exp().unsqueeze(-1), log_gamma.exp().unsqueeze(-1)
     x = eta * eig.w
-    c = 0.5 * (x - torch.log1p(x)).sum(-1)
-    y = gamma * eig.w
-    rest = 0.5 * (y + torch.log1p(gamma * eig.w_inv)).sum(-1)
     s = gamma + eta * eig.lam
     slope = 0.5 * gamma.squeeze(-1) * (x.square() / s).sum(-1)
-    low = log_eta <= -math.log(2.0)
-    return torch.where(low, c, eig.c1 - rest), torch.where(low, eig.c1 - c, rest), slope
+    # one log1p for the small one of the two, selected with a 0/1 float mask (exact, finite
+    # operands; cheaper than torch.where on CPU): low rows x - log1p(x), others
+    # (1 - eta) w + log1p((1 - eta) w_inv)
+    low = (log_eta <= -math.log(2.0)).to(x.dtype).unsqueeze(-1)
+    high = 1.0 - low
+    arg = torch.addcmul(low * x, high, gamma * eig.w_inv)
+    lin = torch.addcmul(low * x, high, gamma * eig.w)
+    small = 0.5 * torch.addcmul(lin, high - low, torch.log1p(arg)).sum(-1)
+    low, high = low.squeeze(-1), high.squeeze(-1)
+    big = eig.c1 - small
+    return low * small + high * big, low * big + high * small, slope
 
 
 def _cov_root(
@@ -360,7 +371,8 @@ def _cov_root(
     log_ratio = target.clamp_min(tiny).log() - (c1 - target).clamp_min(tiny).log()
 
     def fn(u: Tensor) -> tuple[Tensor, Tensor]:
-        c, rest, slope = _cov_terms(F.logsigmoid(u), F.logsigmoid(-u), eig)
+        log_eta = F.logsigmoid(u)
+        c, rest, slope = _cov_terms(log_eta, log_eta - u, eig)
         c, rest = c.clamp_min(tiny), rest.clamp_min(tiny)
         return c.log() - rest.log() - log_ratio, slope * (1.0 / c + 1.0 / rest)
 
