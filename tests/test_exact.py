@@ -120,13 +120,15 @@ def test_softmax_forward_mode_matches_reverse_mode():
     def objective(z):
         return (proj(z, beta).exp() * w).sum()
 
-    jac_rev = torch.autograd.functional.jacobian(proj, (z, beta))
+    zr, br = z.clone().requires_grad_(True), beta.clone().requires_grad_(True)
+    out = proj(zr, br)
+    rows = [torch.autograd.grad(out[i], (zr, br), retain_graph=True) for i in range(5)]
     jac_fwd = torch.func.jacfwd(proj, argnums=(0, 1))(z, beta)
-    for a, b in zip(jac_fwd, jac_rev, strict=True):
-        torch.testing.assert_close(a, b)
-    torch.testing.assert_close(
-        torch.func.hessian(objective)(z), torch.autograd.functional.hessian(objective, z)
-    )
+    torch.testing.assert_close(jac_fwd[0], torch.stack([r[0] for r in rows]))
+    torch.testing.assert_close(jac_fwd[1], torch.stack([r[1] for r in rows]))
+    (g,) = torch.autograd.grad(objective(zr), zr, create_graph=True)
+    hess_rev = torch.stack([torch.autograd.grad(g[i], zr, retain_graph=True)[0] for i in range(5)])
+    torch.testing.assert_close(torch.func.hessian(objective)(z), hess_rev)
 
 
 def test_softmax_module_vmap_and_optimisation():
