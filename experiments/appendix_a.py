@@ -37,7 +37,7 @@ import torch
 from matplotlib.figure import Figure
 from torch import Tensor
 
-from experiments.plotting import format_mean_std, save_band_plot, write_table
+from experiments.plotting import format_mean_std, write_table
 from experiments.runner import Run
 from projection_layers import SoftmaxEntropyProjection
 
@@ -326,7 +326,7 @@ def _example_figure(cfg: Config, res: dict[str, Any], steps: list[int], path: Pa
 
 def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     """Writes ``appendix_a.md`` (the table, also printed), ``appendix_a.png`` (the example run)
-    and ``appendix_a_kl.png`` (KL to (c) per iteration, mean +/- std over the runs).
+    and ``appendix_a_kl.png`` (KL to (c) per iteration: median and 10-90 % over the problems).
 
     Args:
         cfg: the config.
@@ -373,15 +373,23 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     by_id = {r["problem"]: r for r in res}
     example = by_id.get(cfg.example, res[0])
     _example_figure(cfg, example, steps, outdir / "appendix_a.png")
-    save_band_plot(
-        outdir / "appendix_a_kl.png",
-        {
-            label: [[max(v, 1e-18) for v in r["methods"][key]["kl"]] for r in res]
-            for key, label in METHODS.items()
-        },
-        x=steps,
-        xlabel="iteration",
-        ylabel="KL(x || (c))",
-        title=f"KL to the Lagrangian optimum, mean ± std over {len(res)} runs",
-        logy=True,
-    )
+    _kl_figure(res, steps, outdir / "appendix_a_kl.png")
+
+
+def _kl_figure(res: list[dict[str, Any]], steps: list[int], path: Path) -> None:
+    """KL to (c) per iteration: median and 10-90 % band over the problems, log scale."""
+    fig = Figure(figsize=(6.5, 4.0), layout="constrained")
+    ax = fig.add_subplot()
+    for i, (key, label) in enumerate(METHODS.items()):
+        kl = torch.tensor([r["methods"][key]["kl"] for r in res]).clamp_min(1e-18)
+        q = torch.quantile(kl, torch.tensor([0.1, 0.5, 0.9], dtype=kl.dtype), dim=0)
+        style = "--" if key.endswith("exact") else "-"
+        ax.plot(steps, q[1], style, color=f"C{i}", label=label)
+        ax.fill_between(steps, q[0], q[2], color=f"C{i}", alpha=0.2)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("KL(x || (c)) (floored at 1e-18)")
+    ax.set_title(f"KL to the Lagrangian optimum: median, 10-90 % of {len(res)} problems")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
