@@ -12,8 +12,8 @@ with the projection of Sec. 3 (``exact=False``) and once with ``exact=True``, wi
   updates with KL >= 0.999 eps (on the boundary);
 * the seconds per update (B = 11 functions at once).
 
-ProjectionPS has no option for the exact projection; this script replaces the instance's
-``projection`` attribute by ``GaussianEntropyKLProjection(eps, beta, exact=True)``.
+The exact variant is ``ProjectionPS(..., exact=True)``, i.e.
+``GaussianEntropyKLProjection(eps, beta, exact=True)``.
 
     python -m experiments.compare_exact_fig1                  # K = 27 9 6 3 (a few minutes)
     python -m experiments.compare_exact_fig1 --ks 9 3 --iterations 30
@@ -27,7 +27,6 @@ import time
 
 import torch
 
-from projection_layers import GaussianEntropyKLProjection
 from rl.envs.toy_functions import fig1_functions, fig1_initial_distribution
 from rl.search import ProjectionPS
 
@@ -52,9 +51,8 @@ def run_variant(
         lr=lr,
         steps=steps,
         seed=seed,
+        exact=exact,
     )
-    if exact:
-        algo.projection = GaussianEntropyKLProjection(eps, beta, exact=True)
     returns = [fns.expected_value(algo.mean, algo.cov)]
     kls = []
     start = time.perf_counter()

@@ -134,3 +134,19 @@ def test_optimizer_options(keep_best):
     assert float((algo.mean - 1).norm()) < 1.0
     if not keep_best:
         assert int(info["best_step"]) == 20
+
+
+def test_exact_option_reaches_the_kl_boundary():
+    import torch
+
+    from rl.search import ProjectionPS
+
+    theta_star = torch.tensor([3.0, -2.0], dtype=torch.float64)
+    kls = {}
+    for exact in (False, True):
+        algo = ProjectionPS(torch.zeros(2), torch.eye(2), eps=0.1, beta=0.05, seed=0, exact=exact)
+        assert algo.projection.exact is exact
+        theta = algo.ask(9)
+        info = algo.tell(theta, -(theta - theta_star).square().sum(-1))
+        kls[exact] = float(info["kl"])
+    assert kls[True] <= 0.1 + 1e-9 and kls[False] <= 0.1 + 1e-9

@@ -67,6 +67,8 @@ class ProjectionPS(SearchDistribution):
             on pi). If False, Eq. (4) is used with the raw returns.
         keep_best: if True (default), the update returns the iterate with the highest objective
             among all visited ones (all of them satisfy both bounds); else the last one.
+        exact: use the exact-boundary projection (``GaussianEntropyKLProjection(exact=True)``,
+            KL exactly eps wherever the bound is active) instead of the closed form of Sec. 3.
         dtype: dtype of the search math.
 
     Diagnostics (besides ``kl``, ``entropy_loss``, ``objective``): ``surrogate`` (the maximized
@@ -88,6 +90,7 @@ class ProjectionPS(SearchDistribution):
         optimizer_kwargs: dict[str, Any] | None = None,
         standardize_returns: bool = True,
         keep_best: bool = True,
+        exact: bool = False,
         dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__(mean, cov, eps=eps, seed=seed, dtype=dtype)
@@ -105,7 +108,7 @@ class ProjectionPS(SearchDistribution):
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
         self.standardize_returns = bool(standardize_returns)
         self.keep_best = bool(keep_best)
-        self.projection = GaussianEntropyKLProjection(self.eps, self.beta)
+        self.projection = GaussianEntropyKLProjection(self.eps, self.beta, exact=exact)
 
     def _make_optimizer(self, params: Iterable[Tensor]) -> torch.optim.Optimizer:
         return self.optimizer(params, lr=self.lr, **self.optimizer_kwargs)
