@@ -95,7 +95,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._ops import logaddexp
-from .gaussian import kl_parts_log_std
+from .gaussian import kl_parts_log_std, whitened_kl_parts
 
 Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
 
@@ -497,17 +497,9 @@ def dampen_exact_full(
         ``(mean, scale_tril)``.
     """
     d = mean.shape[-1]
-    batch = torch.broadcast_shapes(
-        mean.shape[:-1], q_mean.shape[:-1], scale_tril.shape[:-2], q_scale_tril.shape[:-2]
+    batch, q_tril, rel, m, r, e = whitened_kl_parts(
+        mean, scale_tril, log_diag, q_mean, q_scale_tril
     )
-    q_tril = q_scale_tril.expand(*batch, d, d)
-    diff = (mean - q_mean).expand(*batch, d)
-    z = torch.linalg.solve_triangular(q_tril, diff.unsqueeze(-1), upper=False)
-    m = 0.5 * z.square().sum((-2, -1))
-    rel = torch.linalg.solve_triangular(q_tril, scale_tril.expand(*batch, d, d), upper=False)
-    r = 0.5 * (rel.square().sum((-2, -1)) - d)
-    q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log().sum(-1)
-    e = (q_log_diag - log_diag.sum(-1)).expand(batch)
     active = (m + r + e) > eps
     eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
     eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5))

@@ -81,6 +81,30 @@ def kl_parts(
     return m, r, e.expand_as(m)
 
 
+def whitened_kl_parts(
+    mean: Tensor, scale_tril: Tensor, log_diag: Tensor, q_mean: Tensor, q_scale_tril: Tensor
+) -> tuple[torch.Size, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    r""":func:`kl_parts` and its intermediates, given the log-diagonal of ``scale_tril``.
+
+    Returns:
+        ``(batch, q_tril, M, m, r, e)``: the broadcast batch shape, ``q_scale_tril`` expanded to it,
+        :math:`M = A_q^{-1}A` ``[*batch, d, d]`` and the three parts ``[*batch]``.
+    """
+    d = mean.shape[-1]
+    batch = torch.broadcast_shapes(
+        mean.shape[:-1], q_mean.shape[:-1], scale_tril.shape[:-2], q_scale_tril.shape[:-2]
+    )
+    q_tril = q_scale_tril.expand(*batch, d, d)
+    diff = (mean - q_mean).expand(*batch, d)
+    z = torch.linalg.solve_triangular(q_tril, diff.unsqueeze(-1), upper=False)
+    m = 0.5 * z.square().sum((-2, -1))
+    rel = torch.linalg.solve_triangular(q_tril, scale_tril.expand(*batch, d, d), upper=False)
+    r = 0.5 * (rel.square().sum((-2, -1)) - d)
+    q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log().sum(-1)
+    e = (q_log_diag - log_diag.sum(-1)).expand(batch)
+    return batch, q_tril, rel, m, r, e
+
+
 def kl_parts_diag(
     mean: Tensor, std: Tensor, q_mean: Tensor, q_std: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:

@@ -43,7 +43,7 @@ from torch import Tensor
 from ._ops import logaddexp
 from .entropy import projected_log_std
 from .exact import dampen_exact_diag, dampen_exact_full
-from .gaussian import LOG_2PI_E, kl_parts_log_std
+from .gaussian import LOG_2PI_E, kl_parts_log_std, whitened_kl_parts
 from .validation import (
     as_bound,
     check_cholesky_diagonal,
@@ -119,17 +119,9 @@ def _dampen_full(
     eta2_rule: Eta2Rule,
 ) -> tuple[Tensor, Tensor]:
     d = mean.shape[-1]
-    batch = torch.broadcast_shapes(
-        mean.shape[:-1], q_mean.shape[:-1], scale_tril.shape[:-2], q_scale_tril.shape[:-2]
+    batch, q_tril, rel, m, r, e = whitened_kl_parts(
+        mean, scale_tril, log_diag, q_mean, q_scale_tril
     )
-    q_tril = q_scale_tril.expand(*batch, d, d)
-    diff = (mean - q_mean).expand(*batch, d)
-    z = torch.linalg.solve_triangular(q_tril, diff.unsqueeze(-1), upper=False)
-    m = 0.5 * z.square().sum((-2, -1))
-    rel = torch.linalg.solve_triangular(q_tril, scale_tril.expand(*batch, d, d), upper=False)
-    r = 0.5 * (rel.square().sum((-2, -1)) - d)
-    q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log().sum(-1)
-    e = (q_log_diag - log_diag.sum(-1)).expand(batch)
     active = (m + r + e) > eps
     eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
     # safe operand: sqrt'(0) is infinite, and 0 * inf poisons the gradient of inactive elements
