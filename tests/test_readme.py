@@ -36,3 +36,13 @@ def test_ci_runs_the_readme_test_command_verbatim():
 def test_every_config_named_in_the_readme_exists():
     for name in set(re.findall(r"configs/[\w/.-]+\.ya?ml", README)):
         assert (ROOT / name).is_file(), name
+
+
+def test_projection_layers_example_runs():
+    block = re.findall(r"```python\n(.*?)```", README, flags=re.S)[0]
+    assert "GaussianEntropyKLProjection" in block
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)
+    pf = namespace["PF"]
+    assert float(pf.softmax_entropy(namespace["log_p"]).min()) >= 0.5 - 1e-5
+    assert float(pf.gaussian_entropy_diag(namespace["std"]).min()) >= -1e-5
