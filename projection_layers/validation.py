@@ -11,6 +11,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+try:
+    from torch._C._functorch import is_functorch_wrapped_tensor as _is_transformed
+except ImportError:  # pragma: no cover - older torch
+
+    def _is_transformed(t: Tensor) -> bool:
+        return False
+
+
 _VALIDATE = True
 
 
@@ -28,22 +36,12 @@ def validate_args_enabled() -> bool:
 def _can_inspect(t: Tensor) -> bool:
     if not _VALIDATE or torch.compiler.is_compiling():
         return False
-    try:
-        from torch._C._functorch import is_functorch_wrapped_tensor
-    except ImportError:  # pragma: no cover - older torch
-        return True
-    return not is_functorch_wrapped_tensor(t)
+    return not _is_transformed(t)
 
 
 def is_plain_eager(t: Tensor) -> bool:
     """True outside ``torch.func`` transforms and ``torch.compile`` (where fused nodes may run)."""
-    if torch.compiler.is_compiling():
-        return False
-    try:
-        from torch._C._functorch import is_functorch_wrapped_tensor
-    except ImportError:  # pragma: no cover - older torch
-        return True
-    return not is_functorch_wrapped_tensor(t)
+    return not (torch.compiler.is_compiling() or _is_transformed(t))
 
 
 def check_positive(name: str, value: float | Tensor) -> None:
