@@ -94,7 +94,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ._ops import logaddexp
+from ._ops import logaddexp, shrink_mean
 from .gaussian import kl_parts_log_std, whitened_kl_parts
 
 Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
@@ -403,17 +403,6 @@ def _safe_delta(delta: Tensor, log_eta: Tensor, log_gamma: Tensor, inside: Tenso
     return torch.where(inside & (delta.abs() <= scale), delta, torch.zeros_like(delta))
 
 
-def _mean_step(
-    mean: Tensor, q_mean: Tensor, m: Tensor, cov_kl: Tensor, eps: Tensor, move: Tensor
-) -> Tensor:
-    """The mean step of Sec. 3 where ``move``: m' = eps - cov_kl (as in :mod:`.kl`)."""
-    t1 = eps - cov_kl
-    m_safe = torch.where(move, m, torch.ones_like(m))
-    ratio = (t1 / m_safe).clamp(torch.finfo(m.dtype).tiny, 1.0)
-    eta1 = torch.where(move, ratio.sqrt(), torch.ones_like(m))
-    return q_mean + eta1.unsqueeze(-1) * (mean - q_mean)
-
-
 def dampen_exact_diag(
     mean: Tensor,
     log_std: Tensor,
@@ -462,7 +451,7 @@ def dampen_exact_diag(
     delta = _safe_delta(-(c_star - target) / dc, log_eta, log_gamma, inside)
     exact_log_std = q_log_std + 0.5 * (log_s + delta.unsqueeze(-1) * dlog)
     new_log_std = torch.where(inside.unsqueeze(-1), exact_log_std, closed_log_std)
-    new_mean = _mean_step(mean, q_mean, m, cov_kl, eps, move)
+    new_mean = shrink_mean(mean, q_mean, m, cov_kl, eps, move)
     return new_mean, new_log_std.exp()
 
 
@@ -539,5 +528,5 @@ def dampen_exact_full(
     inner = inner + delta[..., None, None] * dl_deta
     new_tril = torch.where(active[..., None, None], q_tril @ inner, scale_tril.expand(*batch, d, d))
     move = active & ~inside & (m > eps - cov_kl)
-    new_mean = _mean_step(mean.expand(*batch, d), q_mean, m, cov_kl, eps, move)
+    new_mean = shrink_mean(mean.expand(*batch, d), q_mean, m, cov_kl, eps, move)
     return new_mean, new_tril

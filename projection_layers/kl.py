@@ -40,7 +40,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from ._ops import logaddexp
+from ._ops import logaddexp, shrink_mean
 from .entropy import projected_log_std
 from .exact import dampen_exact_diag, dampen_exact_full
 from .gaussian import LOG_2PI_E, kl_parts_log_std, whitened_kl_parts
@@ -80,12 +80,7 @@ def _mean_step(
     mean: Tensor, q_mean: Tensor, m: Tensor, cov_kl: Tensor, eps: Tensor, active: Tensor
 ) -> Tensor:
     """Step 2: shrink the mean so that m' = eps - (r' + e') where the KL still exceeds eps."""
-    t1 = eps - cov_kl
-    move = active & (m > t1)
-    m_safe = torch.where(move, m, torch.ones_like(m))
-    ratio = (t1 / m_safe).clamp(torch.finfo(m.dtype).tiny, 1.0)
-    eta1 = torch.where(move, ratio.sqrt(), torch.ones_like(m))
-    return q_mean + eta1.unsqueeze(-1) * (mean - q_mean)
+    return shrink_mean(mean, q_mean, m, cov_kl, eps, active & (m > eps - cov_kl))
 
 
 def _dampen_diag(
