@@ -63,6 +63,18 @@ class _EntropyScheduleMixin:
     action_space: spaces.Space
     _strict_start = False  # TRPO: the bound must stay below log n (see _check_bounds)
 
+    def __init__(
+        self,
+        policy: str | type[ProjectedActorCriticPolicy],
+        env: Any,
+        *args: Any,
+        entropy_start: float | None = None,
+        entropy_end: float | None = None,
+        **kwargs: Any,
+    ) -> None:
+        self._init_schedule_args(entropy_start, entropy_end)
+        super().__init__(policy, env, *args, **kwargs)  # type: ignore[call-arg]
+
     def _init_schedule_args(self, entropy_start: float | None, entropy_end: float | None) -> None:
         for name, value in (("entropy_start", entropy_start), ("entropy_end", entropy_end)):
             if value is not None and (
@@ -151,18 +163,6 @@ class PPOInq(_EntropyScheduleMixin, PPO):
         "MlpPolicy": ProjectedActorCriticPolicy
     }
 
-    def __init__(
-        self,
-        policy: str | type[ProjectedActorCriticPolicy],
-        env: Any,
-        *args: Any,
-        entropy_start: float | None = None,
-        entropy_end: float | None = None,
-        **kwargs: Any,
-    ) -> None:
-        self._init_schedule_args(entropy_start, entropy_end)
-        super().__init__(policy, env, *args, **kwargs)
-
     def learn(  # type: ignore[override]
         self,
         total_timesteps: int,
@@ -203,18 +203,6 @@ class TRPOInq(_EntropyScheduleMixin, TRPO):
         "MlpPolicy": ProjectedActorCriticPolicy
     }
     _strict_start = True
-
-    def __init__(
-        self,
-        policy: str | type[ProjectedActorCriticPolicy],
-        env: Any,
-        *args: Any,
-        entropy_start: float | None = None,
-        entropy_end: float | None = None,
-        **kwargs: Any,
-    ) -> None:
-        self._init_schedule_args(entropy_start, entropy_end)
-        super().__init__(policy, env, *args, **kwargs)
 
     def learn(  # type: ignore[override]
         self,
