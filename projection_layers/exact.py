@@ -96,6 +96,7 @@ from torch import Tensor
 
 from ._ops import logaddexp, shrink_mean
 from .gaussian import kl_parts_log_std, whitened_kl_parts
+from .validation import is_plain_eager
 
 Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
 
@@ -146,6 +147,32 @@ def _bracketed_newton(
     return v
 
 
+_COMPACT_MIN_ROWS = 512
+"""Below this many rows, gathering the masked rows costs more than it saves (measured on CPU)."""
+
+
+def _on_rows(
+    mask: Tensor, fallback: Tensor, fn: Callable[..., Tensor], *rows: Tensor
+) -> Tensor:
+    """``fn(*rows)`` where ``mask``, ``fallback`` elsewhere; each of ``rows`` and the result have
+    ``mask``'s shape as leading dimensions.
+
+    In plain eager mode, from :data:`_COMPACT_MIN_ROWS` rows on, ``fn`` sees only the masked rows
+    (the root solvers cost a fixed number of passes, and in most batches the bound binds exactly,
+    or at all, in a small share of the rows); under ``torch.func`` transforms and ``torch.compile``, where data-dependent shapes are
+    not allowed, it runs on every row and the result is selected.
+    """
+    rows = tuple(t.expand(mask.shape + t.shape[mask.dim() :]) for t in rows)
+    if mask.numel() < _COMPACT_MIN_ROWS or not is_plain_eager(fallback):
+        return torch.where(mask, fn(*rows), fallback)
+    index = mask.reshape(-1).nonzero().squeeze(-1)
+    if index.numel() == 0:
+        return fallback
+    flat = fallback.reshape(-1).clone()
+    flat[index] = fn(*(t.reshape(-1, *t.shape[mask.dim() :])[index] for t in rows))
+    return flat.reshape(fallback.shape)
+
+
 def _mixture(log_alpha: Tensor, r: Tensor) -> Tensor:
     r""":math:`p = \alpha r + (1-\alpha)/n` from :math:`\log\alpha`, floored at ``tiny``."""
     n = r.shape[-1]
@@ -173,17 +200,21 @@ def _softmax_root(
     chi2 = torch.expm1(log_r + log_n).square().mean(-1).clamp_min(tiny)
     lo = torch.maximum((gap / divergence).clamp_min(tiny).log(), 0.5 * (log_target - chi2.log()))
     lo = lo.clamp(floor, 0.0)
-    r_c = r - 1.0 / n
+    steps = _steps("softmax", r.dtype)
 
-    def fn(v: Tensor) -> tuple[Tensor, Tensor]:
-        p = _mixture(v, r)
-        log_p = p.log()
-        g = (log_n + torch.linalg.vecdot(p, log_p)).clamp_min(tiny)  # log n - H(p)
-        # d(log n - H)/d log(alpha) = alpha sum_i (r_i - 1/n) log p_i
-        return g.log() - log_target, v.exp() * torch.linalg.vecdot(r_c, log_p) / g
+    def solve(r: Tensor, log_target: Tensor, lo: Tensor) -> Tensor:
+        r_c = r - 1.0 / n
 
-    v = _bracketed_newton(fn, lo, torch.zeros_like(lo), _steps("softmax", r.dtype))
-    return torch.where(active, v, torch.zeros_like(v))
+        def fn(v: Tensor) -> tuple[Tensor, Tensor]:
+            p = _mixture(v, r)
+            log_p = p.log()
+            g = (log_n + torch.linalg.vecdot(p, log_p)).clamp_min(tiny)  # log n - H(p)
+            # d(log n - H)/d log(alpha) = alpha sum_i (r_i - 1/n) log p_i
+            return g.log() - log_target, v.exp() * torch.linalg.vecdot(r_c, log_p) / g
+
+        return _bracketed_newton(fn, lo, torch.zeros_like(lo), steps)
+
+    return _on_rows(active, torch.zeros_like(lo), solve, r, log_target, lo)
 
 
 class _BoundaryMixture(torch.autograd.Function):
@@ -361,23 +392,27 @@ def _cov_root(
     """
     tiny = torch.finfo(log_lam.dtype).tiny
     big = -_log_floor(log_lam.dtype)
-    eig = _eigen(log_lam, c1)
     eta_lo = eta_lo.clamp(tiny, 1.0)
     u_p = eta_lo.log() - (1.0 - eta_lo).clamp_min(tiny).log()
     q = torch.expm1(log_lam.abs()).square().sum(-1)
     log_eta2 = (0.5 * ((4.0 * target).clamp_min(tiny).log() - q.log())).clamp_max(-math.log(2.0))
     u_2 = log_eta2 - torch.log1p(-log_eta2.exp())
     lo = torch.maximum(u_p, u_2).clamp(-big, big)
-    log_ratio = target.clamp_min(tiny).log() - (c1 - target).clamp_min(tiny).log()
+    steps = _steps("gaussian", log_lam.dtype)
 
-    def fn(u: Tensor) -> tuple[Tensor, Tensor]:
-        log_eta = F.logsigmoid(u)
-        c, rest, slope = _cov_terms(log_eta, log_eta - u, eig)
-        c, rest = c.clamp_min(tiny), rest.clamp_min(tiny)
-        return c.log() - rest.log() - log_ratio, slope * (1.0 / c + 1.0 / rest)
+    def solve(log_lam: Tensor, c1: Tensor, target: Tensor, lo: Tensor) -> Tensor:
+        eig = _eigen(log_lam, c1)
+        log_ratio = target.clamp_min(tiny).log() - (c1 - target).clamp_min(tiny).log()
 
-    u = _bracketed_newton(fn, lo, torch.full_like(lo, big), _steps("gaussian", log_lam.dtype))
-    u = torch.where(inside, u, lo)
+        def fn(u: Tensor) -> tuple[Tensor, Tensor]:
+            log_eta = F.logsigmoid(u)
+            c, rest, slope = _cov_terms(log_eta, log_eta - u, eig)
+            c, rest = c.clamp_min(tiny), rest.clamp_min(tiny)
+            return c.log() - rest.log() - log_ratio, slope * (1.0 / c + 1.0 / rest)
+
+        return _bracketed_newton(fn, lo, torch.full_like(lo, big), steps)
+
+    u = _on_rows(inside, lo, solve, log_lam, c1, target, lo)
     return F.logsigmoid(u), F.logsigmoid(-u)
 
 
