@@ -4,19 +4,28 @@
 :mod:`projection_layers.softmax` and :mod:`projection_layers.entropy`, but as one autograd node
 each, with hand-derived backward passes, so that a call costs a few tensor passes instead of the
 dozens of small ops (and ``torch.where`` on both sides of every branch) that the reference graph
-records. Where a second derivative is requested (``create_graph=True``, as in TRPO's
-Fisher-vector products) the backward differentiates the reference graph instead, so higher
-derivatives are those of the reference implementation. Inside ``torch.func`` transforms and
-``torch.compile`` the callers use the reference implementation directly.
+records. On CPU (float32/float64) each node runs one fused C++ kernel per direction
+(:mod:`projection_layers._kernels`, SIMD across or along rows); elsewhere, or without the
+kernels, it runs the eager tensor ops below (same results up to rounding). Where a second
+derivative is requested (``create_graph=True``, as in TRPO's Fisher-vector products) the
+backward differentiates the reference graph instead, so higher derivatives are those of the
+reference implementation. Inside ``torch.func`` transforms and ``torch.compile`` the callers use
+the reference implementation directly.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from types import ModuleType
 
 import torch
 from torch import Tensor
+
+from ._kernels import kernels_for
+from .gaussian import LOG_2PI_E
+
+_NO_ROWS: dict[torch.dtype, Tensor] = {}
 
 
 def mixture_alpha_cap(dtype: torch.dtype) -> float:
@@ -28,8 +37,62 @@ def mixture_alpha_cap(dtype: torch.dtype) -> float:
     return 1.0 - 64 * torch.finfo(dtype).eps
 
 
+def _rows_and_bound(
+    x: Tensor, bound: float | Tensor
+) -> tuple[torch.Size, Tensor, Tensor | None, float]:
+    """``x [..., k]`` as ``[rows, k]`` with its bound: one per row (a tensor), or one float.
+
+    Returns ``(batch, flat_x, flat_bound or None, scalar_bound)``.
+    """
+    k = x.shape[-1]
+    if isinstance(bound, Tensor) and bound.dim() > 0:
+        batch = torch.broadcast_shapes(x.shape[:-1], bound.shape)
+        flat = x.expand(*batch, k).reshape(-1, k)
+        return batch, flat, bound.to(x.dtype).expand(batch).reshape(-1).contiguous(), 0.0
+    return x.shape[:-1], x.reshape(-1, k), None, float(bound)
+
+
+def _no_rows(dtype: torch.dtype) -> Tensor:
+    """An empty tensor: tells a kernel to use its scalar bound."""
+    if dtype not in _NO_ROWS:
+        _NO_ROWS[dtype] = torch.empty(0, dtype=dtype)
+    return _NO_ROWS[dtype]
+
+
+def _second_order(reference: Callable, x: Tensor, grad: Tensor, *args) -> Tensor:
+    """Vector-Jacobian product through the reference graph, differentiable (create_graph)."""
+    with torch.enable_grad():
+        ref = reference(x, *args)
+        (g,) = torch.autograd.grad(ref, x, grad, create_graph=True)
+    return g
+
+
+class _SoftmaxProjectionKernel(torch.autograd.Function):
+    """Sec. 6 for ``[rows, n]`` logits in the fused CPU kernels (see :class:`_SoftmaxProjection`
+    for the backward formulas, ``csrc/softmax.cpp`` for the code)."""
+
+    @staticmethod
+    def forward(ctx, logits, beta_rows, beta, kernels: ModuleType, reference: Callable):
+        rows = _no_rows(logits.dtype) if beta_rows is None else beta_rows
+        out, log_p, alpha, gap = kernels.softmax_projection_forward(
+            logits.contiguous(), rows, beta, mixture_alpha_cap(logits.dtype)
+        )
+        ctx.kernels, ctx.reference, ctx.beta = kernels, reference, beta
+        ctx.save_for_backward(logits, beta_rows, out, log_p, alpha, gap)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        logits, beta_rows, out, log_p, alpha, gap = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph: differentiate the reference graph
+            beta = ctx.beta if beta_rows is None else beta_rows
+            return _second_order(ctx.reference, logits, grad, beta), None, None, None, None
+        g = ctx.kernels.softmax_projection_backward(grad.contiguous(), out, log_p, alpha, gap)
+        return g, None, None, None, None
+
+
 class _SoftmaxProjection(torch.autograd.Function):
-    r"""Sec. 6 for ``[rows, n]`` logits, branch-free, with the analytic backward.
+    r"""Sec. 6 for ``[rows, n]`` logits, branch-free, with the analytic backward (eager ops).
 
     With :math:`\pi = \alpha p + (1-\alpha)/n`, :math:`y = \log\pi`,
     :math:`s = \alpha p/\pi = \exp(\log\alpha + \log p - y)`, :math:`\alpha = (L-\beta)/(L-H)`,
@@ -54,7 +117,6 @@ class _SoftmaxProjection(torch.autograd.Function):
         mix = torch.addcmul((1.0 - alpha) / n, alpha, p)
         out = torch.where(active.unsqueeze(-1), mix.log(), log_p)
         ctx.reference = reference
-        ctx.log_n = log_n
         ctx.save_for_backward(logits, beta, log_p, p, out, alpha, gap, active)
         return out
 
@@ -62,10 +124,7 @@ class _SoftmaxProjection(torch.autograd.Function):
     def backward(ctx, grad: Tensor):
         logits, beta, log_p, p, out, alpha, gap, active = ctx.saved_tensors
         if torch.is_grad_enabled():  # create_graph: differentiate the reference graph
-            with torch.enable_grad():
-                ref = ctx.reference(logits, beta)
-                (g_logits,) = torch.autograd.grad(ref, logits, grad, create_graph=True)
-            return g_logits, None, None
+            return _second_order(ctx.reference, logits, grad, beta), None, None
         gs = grad * torch.exp(log_p - out + alpha.log())
         sum_g = grad.sum(-1, keepdim=True)
         sum_gs = gs.sum(-1, keepdim=True)
@@ -78,16 +137,48 @@ class _SoftmaxProjection(torch.autograd.Function):
         return g_logits, None, None
 
 
-def softmax_projection_fast(logits: Tensor, beta: Tensor, reference: Callable) -> Tensor:
+def softmax_projection_fast(
+    logits: Tensor, beta: float | Tensor, reference: Callable[[Tensor, float | Tensor], Tensor]
+) -> Tensor:
     """One-node version of the soft-max projection; ``reference(logits, beta)`` for 2nd order.
 
-    The node works on a ``[rows, n]`` view; leading dimensions of ``logits`` and ``beta`` broadcast.
+    ``beta`` is a float or a tensor broadcasting with ``logits[..., 0]``. The node works on a
+    ``[rows, n]`` view.
     """
     n = logits.shape[-1]
-    batch = torch.broadcast_shapes(logits.shape[:-1], beta.shape)
-    flat_logits = logits.expand(*batch, n).reshape(-1, n)
-    flat_beta = beta.expand(batch).reshape(-1)
-    return _SoftmaxProjection.apply(flat_logits, flat_beta, reference).reshape(*batch, n)
+    kernels = kernels_for(logits)
+    batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
+    if kernels is not None:
+        out = _SoftmaxProjectionKernel.apply(flat, beta_rows, beta_f, kernels, reference)
+    else:
+        flat_beta = (
+            beta_rows if beta_rows is not None else torch.as_tensor(beta_f, dtype=flat.dtype)
+        )
+        out = _SoftmaxProjection.apply(flat, flat_beta.to(flat.device), reference)
+    return out.reshape(*batch, n)
+
+
+class _EntropyProjectionDiagKernel(torch.autograd.Function):
+    """Prop. 1/2 (diagonal) on ``[rows, d]`` in the fused CPU kernels (``csrc/entropy_diag.cpp``;
+    the backward is that of :class:`_EntropyProjectionDiag`)."""
+
+    @staticmethod
+    def forward(ctx, lam, bound_rows, bound, equality, kernels: ModuleType, reference: Callable):
+        d = lam.shape[-1]
+        rows = _no_rows(lam.dtype) if bound_rows is None else bound_rows
+        offset = 0.5 * d * LOG_2PI_E
+        std, active = kernels.entropy_diag_forward(lam.contiguous(), rows, bound, offset, equality)
+        ctx.kernels, ctx.reference = kernels, reference
+        ctx.save_for_backward(lam, std, active)
+        return std
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        lam, std, active = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            return _second_order(ctx.reference, lam, grad), None, None, None, None, None
+        g = ctx.kernels.entropy_diag_backward(grad.contiguous(), std, active)
+        return g, None, None, None, None, None
 
 
 class _EntropyProjectionDiag(torch.autograd.Function):
@@ -108,10 +199,7 @@ class _EntropyProjectionDiag(torch.autograd.Function):
     def backward(ctx, grad: Tensor):
         lam, std, active = ctx.saved_tensors
         if torch.is_grad_enabled():
-            with torch.enable_grad():
-                ref = ctx.reference(lam)
-                (g_lam,) = torch.autograd.grad(ref, lam, grad, create_graph=True)
-            return g_lam, None, None, None
+            return _second_order(ctx.reference, lam, grad), None, None, None
         v = grad * std
         mean_v = v.mean(-1, keepdim=True)
         g_lam = v - mean_v * active.unsqueeze(-1).to(v.dtype)
@@ -119,7 +207,126 @@ class _EntropyProjectionDiag(torch.autograd.Function):
 
 
 def entropy_projection_diag_fast(
-    lam: Tensor, shift: Tensor, active: Tensor, reference: Callable[[Tensor], Tensor]
+    lam: Tensor,
+    bound: float | Tensor,
+    equality: bool,
+    shift_fn: Callable[[Tensor], Tensor],
+    reference: Callable[[Tensor], Tensor],
 ) -> Tensor:
-    """One-node ``exp(lam + shift)``; ``active`` marks rows where the shift depends on ``lam``."""
-    return _EntropyProjectionDiag.apply(lam, shift, active, reference)
+    """One-node ``exp(lam + shift)`` for the bound ``bound`` (broadcasting with ``lam[..., 0]``).
+
+    ``shift_fn(lam)`` is the shift of Prop. 1/2 (eager path) and ``reference(lam)`` the std as an
+    autograd graph (second derivatives).
+    """
+    kernels = kernels_for(lam)
+    if kernels is None:
+        with torch.no_grad():
+            shift = shift_fn(lam)
+            active = torch.ones_like(shift, dtype=torch.bool) if equality else shift > 0
+        return _EntropyProjectionDiag.apply(lam, shift, active, reference)
+    d = lam.shape[-1]
+    batch, flat, bound_rows, bound_f = _rows_and_bound(lam, bound)
+
+    def flat_reference(x: Tensor) -> Tensor:
+        return reference(x.reshape(*batch, d)).reshape(-1, d)
+
+    std = _EntropyProjectionDiagKernel.apply(
+        flat, bound_rows, bound_f, equality, kernels, flat_reference
+    )
+    return std.reshape(*batch, d)
+
+
+class _KLDiagProjectionKernel(torch.autograd.Function):
+    """The diagonal KL projections of Sec. 3 on ``[rows, d]`` in the fused CPU kernels
+    (``csrc/kl_diag.cpp``; its math in ``csrc/kl_diag_math.md``). Gradients flow to the mean and
+    lam only (q, eps and beta are constants here: the callers check)."""
+
+    @staticmethod
+    def forward(
+        ctx, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy, kernels, reference
+    ):
+        e_rows = _no_rows(mean.dtype) if eps_rows is None else eps_rows
+        b_rows = _no_rows(mean.dtype) if beta_rows is None else beta_rows
+        q_log_std = q_std.log()
+        new_mean, new_std, saved = kernels.kl_diag_forward(
+            mean, lam, q_mean, q_std, q_log_std, e_rows, eps, b_rows, beta, entropy
+        )
+        ctx.kernels, ctx.reference, ctx.entropy = kernels, reference, entropy
+        ctx.save_for_backward(mean, lam, q_mean, q_std, q_log_std, new_std, saved)
+        return new_mean, new_std
+
+    @staticmethod
+    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None):
+        mean, lam, q_mean, q_std, q_log_std, new_std, saved = ctx.saved_tensors
+        g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
+        g_std = torch.zeros_like(new_std) if g_std is None else g_std
+        if torch.is_grad_enabled():  # create_graph: differentiate the reference graph
+            needs = ctx.needs_input_grad[:2]
+            wanted = [t for t, need in zip((mean, lam), needs, strict=True) if need]
+            with torch.enable_grad():
+                outs = ctx.reference(mean, lam)
+                grads = iter(
+                    torch.autograd.grad(
+                        outs, wanted, (g_mean, g_std), create_graph=True, allow_unused=True
+                    )
+                )
+            g_m, g_l = (next(grads) if need else None for need in ctx.needs_input_grad[:2])
+        else:
+            g_m, g_l = ctx.kernels.kl_diag_backward(
+                g_mean.contiguous(),
+                g_std.contiguous(),
+                mean,
+                lam,
+                q_mean,
+                q_std,
+                q_log_std,
+                new_std,
+                saved,
+                ctx.entropy,
+            )
+        return g_m, g_l, *([None] * 9)
+
+
+def _row_bound(
+    bound: float | Tensor, batch: torch.Size, like: Tensor
+) -> tuple[Tensor | None, float]:
+    if isinstance(bound, Tensor) and bound.dim() > 0:
+        return bound.to(like.dtype).expand(batch).reshape(-1).contiguous(), 0.0
+    return None, float(bound)
+
+
+def kl_diag_projection_fast(
+    mean: Tensor,
+    lam: Tensor,
+    q_mean: Tensor,
+    q_std: Tensor,
+    eps: float | Tensor,
+    beta: float | Tensor,
+    entropy: bool,
+    reference: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
+) -> tuple[Tensor, Tensor] | None:
+    """The diagonal ``entropy_kl_projection`` (``entropy=True``) or ``kl_projection`` as one
+    fused node, or None where the kernels do not apply (not CPU float32/float64, or gradients
+    wanted for q, eps or beta). ``reference(mean, lam)`` gives second derivatives."""
+    kernels = kernels_for(mean, lam, q_mean, q_std)
+    if kernels is None:
+        return None
+    constants = (q_mean, q_std, eps, beta)
+    if any(isinstance(t, Tensor) and t.requires_grad for t in constants):
+        return None
+    d = q_mean.shape[-1]
+    batch = torch.broadcast_shapes(
+        mean.shape[:-1], lam.shape[:-1], q_mean.shape[:-1], q_std.shape[:-1]
+    )
+    flat = [t.expand(*batch, d).reshape(-1, d).contiguous() for t in (mean, lam, q_mean, q_std)]
+    eps_rows, eps_f = _row_bound(eps, batch, mean)
+    beta_rows, beta_f = _row_bound(beta, batch, mean)
+
+    def flat_reference(m: Tensor, lm: Tensor) -> tuple[Tensor, Tensor]:
+        outs = reference(m.reshape(*batch, d), lm.reshape(*batch, d))
+        return tuple(o.expand(*batch, d).reshape(-1, d) for o in outs)
+
+    new_mean, new_std = _KLDiagProjectionKernel.apply(
+        *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, kernels, flat_reference
+    )
+    return new_mean.reshape(*batch, d), new_std.reshape(*batch, d)

@@ -58,11 +58,12 @@ def entropy_projection_diag(
     if lam.dim() < 1 or lam.shape[-1] < 1:
         raise ValueError(f"lam must have shape [..., d] with d >= 1, got {tuple(lam.shape)}")
     if is_plain_eager(lam):
-        with torch.no_grad():
-            shift = entropy_shift(lam, min_entropy, equality)
-            active = torch.ones_like(shift, dtype=torch.bool) if equality else shift > 0
         return entropy_projection_diag_fast(
-            lam, shift, active, lambda x: projected_log_std(x, min_entropy, equality).exp()
+            lam,
+            min_entropy,
+            equality,
+            lambda x: entropy_shift(x, min_entropy, equality),
+            lambda x: projected_log_std(x, min_entropy, equality).exp(),
         )
     return projected_log_std(lam, min_entropy, equality).exp()
 

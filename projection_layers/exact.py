@@ -151,16 +151,15 @@ _COMPACT_MIN_ROWS = 512
 """Below this many rows, gathering the masked rows costs more than it saves (measured on CPU)."""
 
 
-def _on_rows(
-    mask: Tensor, fallback: Tensor, fn: Callable[..., Tensor], *rows: Tensor
-) -> Tensor:
+def _on_rows(mask: Tensor, fallback: Tensor, fn: Callable[..., Tensor], *rows: Tensor) -> Tensor:
     """``fn(*rows)`` where ``mask``, ``fallback`` elsewhere; each of ``rows`` and the result have
     ``mask``'s shape as leading dimensions.
 
     In plain eager mode, from :data:`_COMPACT_MIN_ROWS` rows on, ``fn`` sees only the masked rows
     (the root solvers cost a fixed number of passes, and in most batches the bound binds exactly,
-    or at all, in a small share of the rows); under ``torch.func`` transforms and ``torch.compile``, where data-dependent shapes are
-    not allowed, it runs on every row and the result is selected.
+    or at all, in a small share of the rows); under ``torch.func`` transforms and
+    ``torch.compile``, where data-dependent shapes are not allowed, it runs on every row and the
+    result is selected.
     """
     rows = tuple(t.expand(mask.shape + t.shape[mask.dim() :]) for t in rows)
     if mask.numel() < _COMPACT_MIN_ROWS or not is_plain_eager(fallback):

@@ -40,6 +40,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from ._fast import kl_diag_projection_fast
 from ._ops import logaddexp, shrink_mean
 from .entropy import projected_log_std
 from .exact import dampen_exact_diag, dampen_exact_full
@@ -51,6 +52,7 @@ from .validation import (
     check_last_dim,
     check_positive,
     covariance_kind,
+    is_plain_eager,
 )
 
 # eta2 from (m, r, e, eps, active): the covariance share of the KL budget.
@@ -198,10 +200,20 @@ def entropy_kl_projection(
         (dampen_exact_diag, dampen_exact_full) if exact else (_dampen_diag, _dampen_full)
     )
     if diagonal:
-        q_log_std = q_scale_tril.log()
-        c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta_t
-        log_std = projected_log_std(tril_param, c)
-        return dampen_diag(mean_param, log_std, q_mean, q_log_std, eps_t, _eta2_entropy_kl)
+
+        def diag(mean: Tensor, lam: Tensor) -> tuple[Tensor, Tensor]:
+            q_log_std = q_scale_tril.log()
+            c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta_t
+            log_std = projected_log_std(lam, c)
+            return dampen_diag(mean, log_std, q_mean, q_log_std, eps_t, _eta2_entropy_kl)
+
+        if not exact and is_plain_eager(mean_param):
+            fused = kl_diag_projection_fast(
+                mean_param, tril_param, q_mean, q_scale_tril, eps, beta, True, diag
+            )
+            if fused is not None:
+                return fused
+        return diag(mean_param, tril_param)
     q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
     c = 0.5 * d * LOG_2PI_E + q_log_diag.sum(-1) - beta_t
     log_diag = projected_log_std(torch.diagonal(tril_param, dim1=-2, dim2=-1), c)
@@ -235,7 +247,17 @@ def kl_projection(
         (dampen_exact_diag, dampen_exact_full) if exact else (_dampen_diag, _dampen_full)
     )
     if diagonal:
-        return dampen_diag(mean_param, tril_param, q_mean, q_scale_tril.log(), eps_t, _eta2_kl)
+
+        def diag(mean: Tensor, lam: Tensor) -> tuple[Tensor, Tensor]:
+            return dampen_diag(mean, lam, q_mean, q_scale_tril.log(), eps_t, _eta2_kl)
+
+        if not exact and is_plain_eager(mean_param):
+            fused = kl_diag_projection_fast(
+                mean_param, tril_param, q_mean, q_scale_tril, eps, 0.0, False, diag
+            )
+            if fused is not None:
+                return fused
+        return diag(mean_param, tril_param)
     log_diag = torch.diagonal(tril_param, dim1=-2, dim2=-1)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
     return dampen_full(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_kl)

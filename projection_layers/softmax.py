@@ -110,7 +110,7 @@ def softmax_entropy_projection(
     if exact:
         return boundary_mix_with_uniform(logits, min_entropy)
     if is_plain_eager(logits):
-        return softmax_projection_fast(logits, as_bound(min_entropy, logits), _reference)
+        return softmax_projection_fast(logits, min_entropy, _reference)
     return _reference(logits, min_entropy)
 
 

@@ -1,0 +1,213 @@
+// The diagonal KL projections of Sec. 3, fused: entropy_kl_projection (Prop. 2 entropy shift, then
+// the Sec. 3 rule eta2 = (eps - max(e, 0)) / (m + r)) and kl_projection (no shift, eta2 = eps/KL).
+// The steps F1-F6 (forward) and B1-B4 (backward, gradients for the mean and lam only) are those of
+// kl_diag_math.md, followed literally from the PyTorch model kl_diag_model.py, which is tested
+// against the reference projection_layers/kl.py.
+#include <ATen/ATen.h>
+
+#include <cmath>
+#include <limits>
+
+#include "layout.h"
+
+namespace projection_layers {
+
+namespace {
+constexpr int kSaved = 8;  // per-row scalars: active, s, eta, r, c_den, c_num, c_mu, eta1
+}
+
+// mean, lam, q_mean, q_std, q_log_std (log q_std, from torch's faster vectorised log): [rows, d];
+// eps_rows/beta_rows: [rows] or empty (then the scalars). Returns (new_mean, new_std,
+// saved [8, rows]).
+std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor& lam,
+                                        const at::Tensor& q_mean, const at::Tensor& q_std,
+                                        const at::Tensor& q_log_std, const at::Tensor& eps_rows, double eps_scalar,
+                                        const at::Tensor& beta_rows, double beta_scalar,
+                                        bool entropy) {
+  const int64_t rows = mean.size(0), d = mean.size(1);
+  auto new_mean = at::empty_like(mean);
+  auto new_std = at::empty_like(mean);
+  auto saved = at::empty({kSaved, rows}, mean.options());
+  AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "kl_diag_forward", [&] {
+    using T = scalar_t;
+    using V = Vectorized<T>;
+    const T *MU = mean.data_ptr<T>(), *LAM = lam.data_ptr<T>();
+    const T *QM = q_mean.data_ptr<T>(), *QS = q_std.data_ptr<T>(), *LQ = q_log_std.data_ptr<T>();
+    const bool eps_per_row = eps_rows.numel() > 0, beta_per_row = beta_rows.numel() > 0;
+    const T* EPS = eps_per_row ? eps_rows.data_ptr<T>() : nullptr;
+    const T* BETA = beta_per_row ? beta_rows.data_ptr<T>() : nullptr;
+    T *NM = new_mean.data_ptr<T>(), *NS = new_std.data_ptr<T>(), *SV = saved.data_ptr<T>();
+    const V zero(0), one(1), half(0.5), two(2), inv_d(T(1) / T(d));
+    const V tiny(std::numeric_limits<T>::min()), eps_all(static_cast<T>(eps_scalar));
+    const V beta_all(static_cast<T>(beta_scalar));
+    for_each_row_block<T>(rows, d, 7, [&](auto& L, T* scratch) {
+      T *mu = L.buf(scratch, 0), *lm = L.buf(scratch, 1), *qm = L.buf(scratch, 2);
+      T *qs = L.buf(scratch, 3), *lq = L.buf(scratch, 4), *dl = L.buf(scratch, 5);
+      T* rho = L.buf(scratch, 6);
+      L.load(MU, mu);
+      L.load(LAM, lm);
+      L.load(QM, qm);
+      L.load(QS, qs, T(1));
+      L.load(LQ, lq);
+      const V eps = eps_per_row ? L.row(EPS) : eps_all;
+      const V beta = beta_per_row ? L.row(BETA) : beta_all;
+      // F1
+      V sum_a = zero, sum_w2 = zero;
+      for (int64_t j = 0; j < L.cols(); ++j) {
+        const V aj = L.col(lm, j) - L.col(lq, j);
+        const V dj = L.col(mu, j) - L.col(qm, j);
+        const V wj = dj / L.col(qs, j);
+        L.set_col(rho, j, aj);
+        L.set_col(dl, j, dj);
+        sum_a = sum_a + L.keep(j, aj, T(0));
+        sum_w2 = sum_w2 + L.keep(j, wj * wj, T(0));
+      }
+      const V A = L.sum(sum_a), m = half * L.sum(sum_w2);
+      // F2
+      V s = zero, e = zero - A;
+      if (entropy) {
+        const V h = A + beta;
+        s = at::vec::maximum(zero - h, zero) * inv_d;
+        e = beta - at::vec::maximum(h, zero);
+      }
+      // F3
+      V sum_x = zero;
+      for (int64_t j = 0; j < L.cols(); ++j) {
+        const V rj = L.col(rho, j) + s;
+        L.set_col(rho, j, rj);
+        sum_x = sum_x + L.keep(j, (two * rj).expm1(), T(0));
+      }
+      const V r = half * L.sum(sum_x);
+      // F4
+      const V kl = m + r + e;
+      const V on = kl > eps;
+      const V e_pos = entropy ? (e >= zero) : zero;
+      const V num = entropy ? eps - select(e_pos, e, zero) : eps;
+      const V den = entropy ? m + r : kl;
+      const V den_s = select(on, den, one);
+      const V eta_raw = select(on, num / den_s, zero);
+      const V eta_ok = on & (eta_raw > zero) & (eta_raw <= one);
+      const V eta = select(on, at::vec::clamp(eta_raw, zero, one), half);
+      const V log_keep = (zero - eta).log1p(), log_eta = eta.log();
+      // F5
+      V sum_mix = zero;
+      for (int64_t j = 0; j < L.cols(); ++j) {
+        const V rj = L.col(rho, j);
+        const V b = log_eta + two * rj;
+        const V t = (zero - (log_keep - b).abs()).exp();
+        const V log_mix = at::vec::maximum(log_keep, b) + t.log1p();
+        const V out = select(on, L.col(lq, j) + half * log_mix, L.col(lm, j) + s).exp();
+        L.set_col(lq, j, out);  // lq now holds the new std
+        sum_mix = sum_mix + L.keep(j, select(on, log_mix, zero), T(0));
+      }
+      const V e2 = zero - half * L.sum(sum_mix);
+      // F6
+      const V t1 = eps - (eta * r + e2);
+      const V move = on & (m > t1);
+      const V ratio_raw = t1 / select(move, m, one);
+      const V ratio_ok = move & (ratio_raw >= tiny) & (ratio_raw <= one);
+      const V eta1 = select(move, at::vec::clamp(ratio_raw, tiny, one).sqrt(), one);
+      for (int64_t j = 0; j < L.cols(); ++j)
+        L.set_col(qm, j, select(move, L.col(qm, j) + eta1 * L.col(dl, j), L.col(mu, j)));
+      L.store(qm, NM);
+      L.store(lq, NS);
+      const V c_den = select(eta_ok, one / den_s, zero);
+      const V c_num = select(eta_ok & e_pos, one / select(eta_ok, num, one), zero);
+      const V c_mu = select(ratio_ok, one / (two * eta1 * select(ratio_ok, m, one)), zero);
+      const V saved_rows[kSaved] = {select(on, one, zero), s, select(on, eta, zero), r,
+                                    c_den, c_num, c_mu, eta1};
+      for (int k = 0; k < kSaved; ++k) L.put_row(saved_rows[k], SV + k * rows);
+    });
+  });
+  return {new_mean, new_std, saved};
+}
+
+// Returns (grad_mean, grad_lam).
+std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Tensor& g_std,
+                                         const at::Tensor& mean, const at::Tensor& lam,
+                                         const at::Tensor& q_mean, const at::Tensor& q_std,
+                                         const at::Tensor& q_log_std, const at::Tensor& new_std,
+                                         const at::Tensor& saved, bool entropy) {
+  const int64_t rows = mean.size(0), d = mean.size(1);
+  auto grad_mean = at::empty_like(mean);
+  auto grad_lam = at::empty_like(mean);
+  AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "kl_diag_backward", [&] {
+    using T = scalar_t;
+    using V = Vectorized<T>;
+    const T *GM = g_mean.data_ptr<T>(), *GS = g_std.data_ptr<T>(), *MU = mean.data_ptr<T>();
+    const T *LAM = lam.data_ptr<T>(), *QM = q_mean.data_ptr<T>(), *QS = q_std.data_ptr<T>();
+    const T *NS = new_std.data_ptr<T>(), *SV = saved.data_ptr<T>(), *LQ = q_log_std.data_ptr<T>();
+    T *OM = grad_mean.data_ptr<T>(), *OL = grad_lam.data_ptr<T>();
+    const V zero(0), one(1), half(0.5), two(2), dd(static_cast<T>(d)), inv_d(T(1) / T(d));
+    for_each_row_block<T>(rows, d, 8, [&](auto& L, T* scratch) {
+      T *gm = L.buf(scratch, 0), *gs = L.buf(scratch, 1), *mu = L.buf(scratch, 2);
+      T *lm = L.buf(scratch, 3), *qm = L.buf(scratch, 4), *qs = L.buf(scratch, 5);
+      T *ns = L.buf(scratch, 6), *lq = L.buf(scratch, 7);
+      L.load(GM, gm);
+      L.load(GS, gs);
+      L.load(MU, mu);
+      L.load(LAM, lm);
+      L.load(QM, qm);
+      L.load(QS, qs, T(1));
+      L.load(NS, ns, T(1));
+      L.load(LQ, lq);
+      const V on = L.row(SV) > zero, s = L.row(SV + rows), eta = L.row(SV + 2 * rows);
+      const V r = L.row(SV + 3 * rows), c_den = L.row(SV + 4 * rows);
+      const V c_num = L.row(SV + 5 * rows), c_mu = L.row(SV + 6 * rows);
+      const V eta1 = L.row(SV + 7 * rows);
+      // B1, B2
+      V r_mu = zero, r_q = zero, r_p = zero, sum_q = zero, sum_p = zero;
+      for (int64_t j = 0; j < L.cols(); ++j) {
+        const V dj = L.col(mu, j) - L.col(qm, j);
+        const V qsj = L.col(qs, j);
+        const V rj = L.col(lm, j) - L.col(lq, j) + s;
+        const V x = select(on, (two * rj).expm1(), zero);
+        const V big_e = one + x;
+        const V nsj = L.col(ns, j);
+        const V y = L.col(gs, j) * nsj;
+        const V u = qsj / nsj;
+        const V v = select(on, u * u, one);
+        const V p = select(on, (eta * big_e) * v, one);
+        const V q = (eta * x) * v;
+        r_mu = r_mu + L.keep(j, L.col(gm, j) * dj, T(0));
+        r_q = r_q + L.keep(j, y * q, T(0));
+        r_p = r_p + L.keep(j, y * p, T(0));
+        sum_q = sum_q + L.keep(j, q, T(0));
+        sum_p = sum_p + L.keep(j, p, T(0));
+        L.set_col(mu, j, dj);     // mu now holds delta
+        L.set_col(lm, j, big_e);  // lam now holds E
+        L.set_col(gs, j, y);      // g_std now holds y
+        L.set_col(ns, j, p);      // new_std now holds p
+      }
+      r_mu = L.sum(r_mu);
+      r_q = L.sum(r_q);
+      r_p = L.sum(r_p);
+      sum_q = L.sum(sum_q);
+      sum_p = L.sum(sum_p);
+      // B3
+      const V t1_bar = c_mu * r_mu;
+      const V zeta = half * (r_q + t1_bar * sum_q) - (eta * r) * t1_bar;
+      const V den_bar = zero - zeta * c_den;
+      const V e_bar = entropy ? zero - zeta * c_num : den_bar;
+      const V m_bar = den_bar - t1_bar * (eta1 * eta1);
+      const V r_bar = den_bar - eta * t1_bar;
+      V shift = e_bar;
+      if (entropy) {
+        const V sum_rho_bar = r_p + t1_bar * sum_p + r_bar * (dd + two * r);
+        shift = select(s > zero, sum_rho_bar * inv_d, e_bar);
+      }
+      // B4
+      for (int64_t j = 0; j < L.cols(); ++j) {
+        const V rho_bar = L.col(ns, j) * (L.col(gs, j) + t1_bar) + r_bar * L.col(lm, j);
+        L.set_col(lm, j, rho_bar - shift);
+        const V qsj = L.col(qs, j);
+        L.set_col(mu, j, eta1 * L.col(gm, j) + m_bar * ((L.col(mu, j) / qsj) / qsj));
+      }
+      L.store(mu, OM);
+      L.store(lm, OL);
+    });
+  });
+  return {grad_mean, grad_lam};
+}
+
+}  // namespace projection_layers

@@ -1,0 +1,228 @@
+// Layouts for the fused kernels: one kernel body, SIMD across rows or along rows.
+//
+// Every projection reduces over the last dimension of a [rows, d] tensor and then maps each
+// element with per-row scalars. A kernel body is written once, as a generic lambda over a
+// layout L, in terms of "columns" (vectors of W = Vectorized<T>::size() lanes) and per-row
+// values (vectors too):
+//
+//   TileLayout (d < kRowModeMinD = 4W): W rows at once, transposed into scratch; column j holds
+//     element j of W rows, a per-row value is one lane per row, and a sum over the row is a plain
+//     vector sum over the d columns. A partial last tile is padded with copies of its last row.
+//   RowLayout (d >= kRowModeMinD): one row at a time, copied into scratch; column j holds
+//     elements [jW, jW + W) of the row (the tail zero-padded), per-row values are broadcast, and
+//     row sums end with a horizontal reduction.
+//
+// Bodies load inputs with L.load, compute on L.col / L.set_col, mask reduction terms with
+// L.keep(j, x, fill) (padding lanes of the tail column in row mode; a no-op for tiles), finish
+// reductions with L.sum / L.max, and write results with L.store / L.put_row.
+#pragma once
+
+#include <ATen/Parallel.h>
+#include <ATen/cpu/vec/functional.h>
+#include <ATen/cpu/vec/vec.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+namespace projection_layers {
+
+using at::vec::Vectorized;
+
+template <typename T>
+constexpr int lanes() {
+  return Vectorized<T>::size();
+}
+
+template <typename T>
+constexpr int64_t kRowModeMinD = 4 * lanes<T>();  // measured: row mode pays off from ~4 columns
+
+// lane-wise select: mask lanes are all-ones (true) or zero, as the comparison operators return
+template <typename T>
+inline Vectorized<T> select(const Vectorized<T>& mask, const Vectorized<T>& a,
+                            const Vectorized<T>& b) {
+  return Vectorized<T>::blendv(b, a, mask);
+}
+
+template <typename T>
+inline Vectorized<T> all_true() {
+  const Vectorized<T> zero(T(0));
+  return zero == zero;
+}
+
+// Kahan-compensated lane-wise sum (built without -ffast-math, so the compensation is kept)
+template <typename T>
+struct CompensatedSum {
+  Vectorized<T> sum{T(0)}, carry{T(0)};
+  void add(const Vectorized<T>& x) {
+    const Vectorized<T> y = x - carry;
+    const Vectorized<T> t = sum + y;
+    carry = (t - sum) - y;
+    sum = t;
+  }
+};
+
+template <typename T>
+struct TileLayout {
+  using V = Vectorized<T>;
+  static constexpr int W = lanes<T>();
+  int64_t d = 0;
+  int64_t r0 = 0;
+  int nr = 0;
+
+  int64_t cols() const { return d; }
+  T* buf(T* scratch, int k) const { return scratch + k * d * W; }
+  V col(const T* b, int64_t j) const { return V::loadu(b + j * W); }
+  void set_col(T* b, int64_t j, const V& v) const { v.store(b + j * W); }
+  V keep(int64_t, const V& x, T) const { return x; }
+  V sum(const V& acc) const { return acc; }
+  V max(const V& acc) const { return acc; }
+
+  V row(const T* x) const {
+    if (nr == W) return V::loadu(x + r0);
+    alignas(64) T tmp[W];
+    for (int k = 0; k < W; ++k) tmp[k] = x[r0 + std::min(k, nr - 1)];
+    return V::loadu(tmp);
+  }
+  void put_row(const V& v, T* x) const { v.store(x + r0, nr); }
+
+  // rows [r0, r0 + nr) of X (row stride d) into b, column-major (a partial tile repeats its last
+  // row, so `fill` is not needed)
+  void load(const T* X, T* b, T /*fill*/ = T(0)) const {
+    const T* base = X + r0 * d;
+    if (nr == W) {
+      if (d == 1) {
+        V::loadu(base).store(b);
+        return;
+      }
+      using I = at::vec::int_same_size_t<T>;
+      const auto index = Vectorized<I>::arange(0, static_cast<I>(d));
+      for (int64_t j = 0; j < d; ++j) at::vec::gather<sizeof(T)>(base + j, index).store(b + j * W);
+      return;
+    }
+    for (int k = 0; k < W; ++k) {
+      const T* row = base + std::min(k, nr - 1) * d;
+      for (int64_t j = 0; j < d; ++j) b[j * W + k] = row[j];
+    }
+  }
+
+  void store(const T* b, T* X) const {
+    T* base = X + r0 * d;
+    if (d == 1) {
+      V::loadu(b).store(base, nr);
+      return;
+    }
+#if defined(CPU_CAPABILITY_AVX512)
+    if (nr == W) {
+      if constexpr (sizeof(T) == 4) {
+        const __m512i index = _mm512_mullo_epi32(
+            _mm512_set_epi32(15, 14, 13, 12, 11, 10, 9, 8, 7, 6, 5, 4, 3, 2, 1, 0),
+            _mm512_set1_epi32(static_cast<int>(d)));
+        for (int64_t j = 0; j < d; ++j)
+          _mm512_i32scatter_ps(base + j, index, _mm512_loadu_ps(b + j * W), 4);
+      } else {
+        const __m512i index =
+            _mm512_mullo_epi64(_mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0), _mm512_set1_epi64(d));
+        for (int64_t j = 0; j < d; ++j)
+          _mm512_i64scatter_pd(base + j, index, _mm512_loadu_pd(b + j * W), 8);
+      }
+      return;
+    }
+#endif
+    for (int k = 0; k < nr; ++k)
+      for (int64_t j = 0; j < d; ++j) base[k * d + j] = b[j * W + k];
+  }
+};
+
+template <typename T>
+struct RowLayout {
+  using V = Vectorized<T>;
+  static constexpr int W = lanes<T>();
+  int64_t d = 0;
+  int64_t n_cols = 0;
+  int tail = W;  // valid lanes of the last column
+  V tail_mask = all_true<T>();
+  int64_t r = 0;
+
+  explicit RowLayout(int64_t d_) : d(d_), n_cols((d_ + W - 1) / W) {
+    tail = static_cast<int>(d - (n_cols - 1) * W);
+    alignas(64) T m[W];
+    const V ones = all_true<T>();
+    alignas(64) T one_bits[W];
+    ones.store(one_bits);
+    for (int k = 0; k < W; ++k) m[k] = k < tail ? one_bits[k] : T(0);
+    tail_mask = V::loadu(m);
+  }
+
+  int64_t cols() const { return n_cols; }
+  T* buf(T* scratch, int k) const { return scratch + k * n_cols * W; }
+  V col(const T* b, int64_t j) const { return V::loadu(b + j * W); }
+  void set_col(T* b, int64_t j, const V& v) const { v.store(b + j * W); }
+  V keep(int64_t j, const V& x, T fill) const {
+    return (j == n_cols - 1 && tail < W) ? select(tail_mask, x, V(fill)) : x;
+  }
+  // horizontal reductions, pairwise over the lanes (at::vec's generic vec_reduce_all loops over
+  // the lanes with one vector op each, which dominated row mode)
+  V sum(const V& acc) const {
+    alignas(64) T x[W];
+    acc.store(x);
+    for (int w = W / 2; w > 0; w /= 2)
+      for (int k = 0; k < w; ++k) x[k] += x[k + w];
+    return V(x[0]);
+  }
+  V max(const V& acc) const {
+    alignas(64) T x[W];
+    acc.store(x);
+    for (int w = W / 2; w > 0; w /= 2)
+      for (int k = 0; k < w; ++k) x[k] = (x[k] < x[k + w] || x[k + w] != x[k + w]) ? x[k + w] : x[k];
+    return V(x[0]);
+  }
+  V row(const T* x) const { return V(x[r]); }
+  void put_row(const V& v, T* x) const {
+    alignas(64) T tmp[W];
+    v.store(tmp);
+    x[r] = tmp[0];
+  }
+  // the row into b; the tail lanes get `fill` (pick a value the body can compute with safely)
+  void load(const T* X, T* b, T fill = T(0)) const {
+    std::memcpy(b, X + r * d, d * sizeof(T));
+    std::fill(b + d, b + n_cols * W, fill);
+  }
+  void store(const T* b, T* X) const { std::memcpy(X + r * d, b, d * sizeof(T)); }
+};
+
+// Runs body(L, scratch) over all rows of a [rows, d] problem in the layout chosen by d, in
+// parallel chunks; scratch holds n_buffers buffers (L.buf(scratch, k)) for the calling thread.
+template <typename T, typename Body>
+inline void for_each_row_block(int64_t rows, int64_t d, int n_buffers, const Body& body) {
+  constexpr int W = lanes<T>();
+  if (rows == 0) return;
+  if (d < kRowModeMinD<T>) {
+    const int64_t n_tiles = (rows + W - 1) / W;
+    const int64_t grain = std::max<int64_t>(1, 32768 / (W * std::max<int64_t>(d, 1)));
+    at::parallel_for(0, n_tiles, grain, [&](int64_t t0, int64_t t1) {
+      std::vector<T> scratch(static_cast<size_t>(n_buffers) * std::max<int64_t>(d, 1) * W);
+      TileLayout<T> L;
+      L.d = d;
+      for (int64_t t = t0; t < t1; ++t) {
+        L.r0 = t * W;
+        L.nr = static_cast<int>(std::min<int64_t>(W, rows - L.r0));
+        body(L, scratch.data());
+      }
+    });
+    return;
+  }
+  const int64_t grain = std::max<int64_t>(1, 32768 / d);
+  at::parallel_for(0, rows, grain, [&](int64_t q0, int64_t q1) {
+    RowLayout<T> L(d);
+    std::vector<T> scratch(static_cast<size_t>(n_buffers) * L.cols() * W);
+    for (int64_t q = q0; q < q1; ++q) {
+      L.r = q;
+      body(L, scratch.data());
+    }
+  });
+}
+
+}  // namespace projection_layers

@@ -1,0 +1,34 @@
+// Python bindings of the fused CPU kernels (loaded by projection_layers/_kernels.py).
+#include <torch/extension.h>
+
+namespace projection_layers {
+std::vector<at::Tensor> entropy_diag_forward(const at::Tensor&, const at::Tensor&, double, double,
+                                             bool);
+at::Tensor entropy_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&);
+std::vector<at::Tensor> softmax_projection_forward(const at::Tensor&, const at::Tensor&, double,
+                                                   double);
+at::Tensor softmax_projection_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                       const at::Tensor&, const at::Tensor&);
+std::vector<at::Tensor> kl_diag_forward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                        double, const at::Tensor&, double, bool);
+std::vector<at::Tensor> kl_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                         const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                         const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                         bool);
+}  // namespace projection_layers
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  using namespace projection_layers;
+  m.def("entropy_diag_forward", &entropy_diag_forward, "Prop. 1/2 diagonal: (lam, bound rows or empty, bound, offset, equality) -> (std, active)");
+  m.def("entropy_diag_backward", &entropy_diag_backward, "gradient w.r.t. lam");
+  m.def("softmax_projection_forward", &softmax_projection_forward,
+        "Sec. 6: (logits, beta rows or empty, beta, alpha cap) -> (out, log_p, alpha, gap)");
+  m.def("softmax_projection_backward", &softmax_projection_backward, "gradient w.r.t. logits");
+  m.def("kl_diag_forward", &kl_diag_forward,
+        "Sec. 3 diagonal: (mean, lam, q_mean, q_std, log q_std, eps rows or empty, eps, beta rows "
+        "or empty, beta, entropy) -> (mean, std, saved [8, rows])");
+  m.def("kl_diag_backward", &kl_diag_backward,
+        "(g_mean, g_std, mean, lam, q_mean, q_std, log q_std, new std, saved, entropy) -> "
+        "(g_mean, g_lam)");
+}

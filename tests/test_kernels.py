@@ -1,0 +1,162 @@
+"""The fused CPU kernels: built on this machine, and equal to the eager paths in both layouts.
+
+The kernels work on tiles of W rows for short rows and along each row for long ones
+(projection_layers/csrc/layout.h), with W = 8 or 16 (float32) and 4 or 8 (float64); the sizes
+below cover both layouts, full and partial tiles, and tail columns for every W.
+"""
+
+import math
+
+import pytest
+import torch
+
+from projection_layers import _kernels
+from projection_layers import functional as PF
+
+SIZES = [1, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 63, 64, 65, 100, 129]
+ROWS = 37  # not a multiple of any W: the last tile is partial
+
+
+def test_the_kernels_build_here():
+    # CI must exercise the kernels, not silently fall back to eager ops
+    assert _kernels.kernels_for(torch.zeros(1)) is not None
+
+
+def test_a_failed_build_warns_and_falls_back():
+    with pytest.warns(RuntimeWarning, match="could not be built"):
+        assert _kernels.build(("no_such_file.cpp",), name="projection_layers_missing") is None
+
+
+def test_kernels_are_skipped_for_other_devices_dtypes_and_when_disabled(monkeypatch):
+    assert _kernels.kernels_for(torch.zeros(1, dtype=torch.float16)) is None
+    assert _kernels.kernels_for(torch.zeros(1, device="meta")) is None
+    monkeypatch.setenv("PROJECTION_LAYERS_KERNELS", "0")
+    assert _kernels.kernels_for(torch.zeros(1)) is None
+
+
+def _value_and_grad(fn, x, g):
+    x = x.detach().clone().requires_grad_(True)
+    y = fn(x)
+    (gx,) = torch.autograd.grad(y, x, g)
+    return y.detach(), gx
+
+
+def _both_paths(fn, x, g, monkeypatch):
+    kernel = _value_and_grad(fn, x, g)
+    with monkeypatch.context() as m:
+        m.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        eager = _value_and_grad(fn, x, g)
+    return kernel, eager
+
+
+def _assert_close(kernel, eager, dtype):
+    (y_k, g_k), (y_e, g_e) = kernel, eager
+    assert torch.isfinite(y_k).all() and torch.isfinite(g_k).all()
+    if dtype == torch.float64:
+        torch.testing.assert_close(y_k, y_e, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(
+            g_k, g_e, rtol=1e-9, atol=1e-9 * max(1.0, float(g_e.abs().max()))
+        )
+    else:  # different summation orders; the gradient tolerance scales with its magnitude
+        torch.testing.assert_close(y_k, y_e, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(
+            g_k, g_e, rtol=1e-4, atol=1e-4 * max(1.0, float(g_e.abs().max()))
+        )
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n", SIZES)
+def test_softmax_kernel_matches_eager(n, dtype, monkeypatch):
+    gen = torch.Generator().manual_seed(n)
+    z = (torch.randn(ROWS, n, generator=gen, dtype=torch.float64) * 3).to(dtype)
+    g = torch.randn(ROWS, n, generator=gen, dtype=torch.float64).to(dtype)
+    # one bound per row: about half of the rows active
+    beta = (torch.rand(ROWS, generator=gen, dtype=torch.float64) * math.log(n)).to(dtype)
+    kernel, eager = _both_paths(lambda x: PF.softmax_entropy_projection(x, beta), z, g, monkeypatch)
+    _assert_close(kernel, eager, dtype)
+
+
+@pytest.mark.parametrize("equality", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("d", SIZES)
+def test_entropy_diag_kernel_matches_eager(d, dtype, equality, monkeypatch):
+    gen = torch.Generator().manual_seed(d)
+    lam = (torch.randn(ROWS, d, generator=gen, dtype=torch.float64) * 2).to(dtype)
+    g = torch.randn(ROWS, d, generator=gen, dtype=torch.float64).to(dtype)
+    bound = 0.5 * d * PF.LOG_2PI_E + torch.randn(ROWS, generator=gen, dtype=torch.float64) * d
+    fn = lambda x: PF.entropy_projection_diag(x, bound.to(dtype), equality)  # noqa: E731
+    kernel, eager = _both_paths(fn, lam, g, monkeypatch)
+    _assert_close(kernel, eager, dtype)
+
+
+@pytest.mark.parametrize("n", [3, 20, 40])
+def test_kernel_paths_pass_gradcheck(n):
+    gen = torch.Generator().manual_seed(n)
+    z = torch.randn(9, n, generator=gen, dtype=torch.float64) * 3
+    beta = torch.rand(9, generator=gen, dtype=torch.float64) * math.log(n)
+    assert torch.autograd.gradcheck(
+        lambda x: PF.softmax_entropy_projection(x, beta), (z.requires_grad_(),)
+    )
+    lam = torch.randn(9, n, generator=gen, dtype=torch.float64)
+    bound = 0.5 * n * PF.LOG_2PI_E + torch.randn(9, generator=gen, dtype=torch.float64) * n
+    assert torch.autograd.gradcheck(
+        lambda x: PF.entropy_projection_diag(x, bound), (lam.requires_grad_(),)
+    )
+
+
+def _kl_inputs(d, dtype, seed, rows=ROWS):
+    gen = torch.Generator().manual_seed(seed)
+    mean = torch.randn(rows, d, generator=gen, dtype=torch.float64) * 0.5
+    lam = torch.randn(rows, d, generator=gen, dtype=torch.float64) * 0.5
+    q_mean = torch.randn(rows, d, generator=gen, dtype=torch.float64) * 0.1
+    q_std = (torch.randn(rows, d, generator=gen, dtype=torch.float64) * 0.3).exp()
+    g = [torch.randn(rows, d, generator=gen, dtype=torch.float64).to(dtype) for _ in range(2)]
+    return [t.to(dtype) for t in (mean, lam, q_mean, q_std)], g
+
+
+@pytest.mark.parametrize("rule", ["entropy_kl", "kl"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("d", SIZES)
+def test_kl_diag_kernel_matches_eager(d, dtype, rule, monkeypatch):
+    (mean, lam, q_mean, q_std), (g_mean, g_std) = _kl_inputs(d, dtype, seed=d)
+    # per-row eps: rows with the KL inactive, with the mean moved, and with the mean kept
+    eps = torch.linspace(0.02, 0.4, ROWS, dtype=dtype) * d
+
+    def fn(m, lm):
+        if rule == "kl":
+            return PF.kl_projection(m, lm, q_mean, q_std, eps)
+        return PF.entropy_kl_projection(m, lm, q_mean, q_std, eps, 0.5 * eps)
+
+    def run():
+        m, lm = mean.clone().requires_grad_(), lam.clone().requires_grad_()
+        out = fn(m, lm)
+        grads = torch.autograd.grad(out, (m, lm), (g_mean, g_std))
+        return [o.detach() for o in out], grads
+
+    (out_k, grad_k) = run()
+    with monkeypatch.context() as mp:
+        mp.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        (out_e, grad_e) = run()
+    for k, e in zip([*out_k, *grad_k], [*out_e, *grad_e], strict=True):
+        assert torch.isfinite(k).all()
+        if dtype == torch.float64:
+            torch.testing.assert_close(
+                k, e, rtol=1e-10, atol=1e-10 * max(1.0, float(e.abs().max()))
+            )
+        else:
+            torch.testing.assert_close(k, e, rtol=1e-4, atol=1e-4 * max(1.0, float(e.abs().max())))
+
+
+@pytest.mark.parametrize("d", [1, 5, 40])
+def test_kl_diag_kernel_passes_gradcheck_and_gradgradcheck(d):
+    (mean, lam, q_mean, q_std), _ = _kl_inputs(d, torch.float64, seed=100 + d, rows=11)
+    eps = torch.linspace(0.02, 0.4, 11, dtype=torch.float64) * d
+
+    def fn(m, lm):
+        return PF.entropy_kl_projection(m, lm, q_mean, q_std, eps, 0.5 * eps)
+
+    inputs = (mean.requires_grad_(), lam.requires_grad_())
+    assert torch.autograd.gradcheck(fn, inputs)
+    assert torch.autograd.gradgradcheck(fn, inputs)  # second order: the reference graph
+    # gradients for one input only (the other a constant)
+    assert torch.autograd.gradgradcheck(lambda lm: fn(mean.detach(), lm), (lam,))
