@@ -253,10 +253,13 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
         )
         ctx.kernels, ctx.reference, ctx.entropy = kernels, reference, entropy
         ctx.save_for_backward(mean, lam, q_mean, q_std, q_log_std, new_std, saved)
-        return new_mean, new_std
+        # rows where the KL bound is active and the mean kept: the closed form lands inside there
+        inside = (saved[0] > 0) & (saved[8] == 0)
+        ctx.mark_non_differentiable(inside)
+        return new_mean, new_std, inside
 
     @staticmethod
-    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None):
+    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None, _g_inside: None):
         mean, lam, q_mean, q_std, q_log_std, new_std, saved = ctx.saved_tensors
         g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
         g_std = torch.zeros_like(new_std) if g_std is None else g_std
@@ -304,10 +307,17 @@ def kl_diag_projection_fast(
     beta: float | Tensor,
     entropy: bool,
     reference: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
+    refine: Callable[..., Tensor] | None = None,
 ) -> tuple[Tensor, Tensor] | None:
     """The diagonal ``entropy_kl_projection`` (``entropy=True``) or ``kl_projection`` as one
     fused node, or None where the kernels do not apply (not CPU float32/float64, or gradients
-    wanted for q, eps or beta). ``reference(mean, lam)`` gives second derivatives."""
+    wanted for q, eps or beta). ``reference(mean, lam)`` gives second derivatives.
+
+    ``refine(mean, lam, q_mean, q_std, eps, beta) -> std``, if given, recomputes the std of the
+    rows where the closed form lands strictly inside the KL bound (active, mean kept), on those
+    rows only (``[k, d]``; eps and beta ``[k]`` or floats): the exact-boundary variants use it,
+    since everywhere else their result is the closed form's.
+    """
     kernels = kernels_for(mean, lam, q_mean, q_std)
     if kernels is None:
         return None
@@ -326,7 +336,14 @@ def kl_diag_projection_fast(
         outs = reference(m.reshape(*batch, d), lm.reshape(*batch, d))
         return tuple(o.expand(*batch, d).reshape(-1, d) for o in outs)
 
-    new_mean, new_std = _KLDiagProjectionKernel.apply(
+    new_mean, new_std, inside = _KLDiagProjectionKernel.apply(
         *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, kernels, flat_reference
     )
+    if refine is not None:
+        index = inside.nonzero().squeeze(-1)
+        if index.numel() > 0:
+            sub_eps = eps_f if eps_rows is None else eps_rows[index]
+            sub_beta = beta_f if beta_rows is None else beta_rows[index]
+            std_rows = refine(*(t[index] for t in flat), sub_eps, sub_beta)
+            new_std = new_std.index_put((index,), std_rows)
     return new_mean.reshape(*batch, d), new_std.reshape(*batch, d)

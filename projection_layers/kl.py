@@ -155,6 +155,43 @@ def _check_inputs(
     return diagonal
 
 
+def _entropy_kl_diag(
+    mean: Tensor,
+    lam: Tensor,
+    q_mean: Tensor,
+    q_std: Tensor,
+    eps: Tensor,
+    beta: Tensor,
+    exact: bool,
+) -> tuple[Tensor, Tensor]:
+    """Diagonal :func:`entropy_kl_projection` as eager tensor ops (the reference)."""
+    d = q_mean.shape[-1]
+    q_log_std = q_std.log()
+    c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta
+    log_std = projected_log_std(lam, c)
+    dampen = dampen_exact_diag if exact else _dampen_diag
+    return dampen(mean, log_std, q_mean, q_log_std, eps, _eta2_entropy_kl)
+
+
+def _kl_diag(
+    mean: Tensor, lam: Tensor, q_mean: Tensor, q_std: Tensor, eps: Tensor, exact: bool
+) -> tuple[Tensor, Tensor]:
+    """Diagonal :func:`kl_projection` as eager tensor ops (the reference)."""
+    dampen = dampen_exact_diag if exact else _dampen_diag
+    return dampen(mean, lam, q_mean, q_std.log(), eps, _eta2_kl)
+
+
+def _refine_entropy_kl(mean, lam, q_mean, q_std, eps, beta) -> Tensor:
+    """The exact variant's std on rows where the closed form lands inside (see
+    :func:`~projection_layers._fast.kl_diag_projection_fast`)."""
+    eps_t, beta_t = as_bound(eps, mean), as_bound(beta, mean)
+    return _entropy_kl_diag(mean, lam, q_mean, q_std, eps_t, beta_t, True)[1]
+
+
+def _refine_kl(mean, lam, q_mean, q_std, eps, _beta) -> Tensor:
+    return _kl_diag(mean, lam, q_mean, q_std, as_bound(eps, mean), True)[1]
+
+
 def entropy_kl_projection(
     mean_param: Tensor,
     tril_param: Tensor,
@@ -196,28 +233,27 @@ def entropy_kl_projection(
     eps_t = as_bound(eps, q_mean)
     beta_t = as_bound(beta, q_mean)
     d = q_mean.shape[-1]
-    dampen_diag, dampen_full = (
-        (dampen_exact_diag, dampen_exact_full) if exact else (_dampen_diag, _dampen_full)
-    )
     if diagonal:
-
-        def diag(mean: Tensor, lam: Tensor) -> tuple[Tensor, Tensor]:
-            q_log_std = q_scale_tril.log()
-            c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta_t
-            log_std = projected_log_std(lam, c)
-            return dampen_diag(mean, log_std, q_mean, q_log_std, eps_t, _eta2_entropy_kl)
-
-        if not exact and is_plain_eager(mean_param):
+        if is_plain_eager(mean_param):
             fused = kl_diag_projection_fast(
-                mean_param, tril_param, q_mean, q_scale_tril, eps, beta, True, diag
+                mean_param,
+                tril_param,
+                q_mean,
+                q_scale_tril,
+                eps,
+                beta,
+                True,
+                lambda m, lam: _entropy_kl_diag(m, lam, q_mean, q_scale_tril, eps_t, beta_t, False),
+                _refine_entropy_kl if exact else None,
             )
             if fused is not None:
                 return fused
-        return diag(mean_param, tril_param)
+        return _entropy_kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, beta_t, exact)
     q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
     c = 0.5 * d * LOG_2PI_E + q_log_diag.sum(-1) - beta_t
     log_diag = projected_log_std(torch.diagonal(tril_param, dim1=-2, dim2=-1), c)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
+    dampen_full = dampen_exact_full if exact else _dampen_full
     return dampen_full(
         mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_entropy_kl
     )
@@ -243,23 +279,25 @@ def kl_projection(
     check_positive("eps", eps)
     diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
     eps_t = as_bound(eps, q_mean)
-    dampen_diag, dampen_full = (
-        (dampen_exact_diag, dampen_exact_full) if exact else (_dampen_diag, _dampen_full)
-    )
     if diagonal:
-
-        def diag(mean: Tensor, lam: Tensor) -> tuple[Tensor, Tensor]:
-            return dampen_diag(mean, lam, q_mean, q_scale_tril.log(), eps_t, _eta2_kl)
-
-        if not exact and is_plain_eager(mean_param):
+        if is_plain_eager(mean_param):
             fused = kl_diag_projection_fast(
-                mean_param, tril_param, q_mean, q_scale_tril, eps, 0.0, False, diag
+                mean_param,
+                tril_param,
+                q_mean,
+                q_scale_tril,
+                eps,
+                0.0,
+                False,
+                lambda m, lam: _kl_diag(m, lam, q_mean, q_scale_tril, eps_t, False),
+                _refine_kl if exact else None,
             )
             if fused is not None:
                 return fused
-        return diag(mean_param, tril_param)
+        return _kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, exact)
     log_diag = torch.diagonal(tril_param, dim1=-2, dim2=-1)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
+    dampen_full = dampen_exact_full if exact else _dampen_full
     return dampen_full(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t, _eta2_kl)
 
 

@@ -114,18 +114,20 @@ def _kl_inputs(d, dtype, seed, rows=ROWS):
     return [t.to(dtype) for t in (mean, lam, q_mean, q_std)], g
 
 
+@pytest.mark.parametrize("exact", [False, True])
 @pytest.mark.parametrize("rule", ["entropy_kl", "kl"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("d", SIZES)
-def test_kl_diag_kernel_matches_eager(d, dtype, rule, monkeypatch):
+def test_kl_diag_kernel_matches_eager(d, dtype, rule, exact, monkeypatch):
+    # exact=True: the kernel's closed form, refined on the rows where it lands inside
     (mean, lam, q_mean, q_std), (g_mean, g_std) = _kl_inputs(d, dtype, seed=d)
     # per-row eps: rows with the KL inactive, with the mean moved, and with the mean kept
     eps = torch.linspace(0.02, 0.4, ROWS, dtype=dtype) * d
 
     def fn(m, lm):
         if rule == "kl":
-            return PF.kl_projection(m, lm, q_mean, q_std, eps)
-        return PF.entropy_kl_projection(m, lm, q_mean, q_std, eps, 0.5 * eps)
+            return PF.kl_projection(m, lm, q_mean, q_std, eps, exact=exact)
+        return PF.entropy_kl_projection(m, lm, q_mean, q_std, eps, 0.5 * eps, exact=exact)
 
     def run():
         m, lm = mean.clone().requires_grad_(), lam.clone().requires_grad_()

@@ -13,12 +13,14 @@
 namespace projection_layers {
 
 namespace {
-constexpr int kSaved = 8;  // per-row scalars: active, s, eta, r, c_den, c_num, c_mu, eta1
+// per-row scalars: active, s, eta, r, c_den, c_num, c_mu, eta1 (the backward's), and move (1 where
+// the mean step ran: the exact variant refines the other active rows)
+constexpr int kSaved = 9;
 }
 
 // mean, lam, q_mean, q_std, q_log_std (log q_std, from torch's faster vectorised log): [rows, d];
 // eps_rows/beta_rows: [rows] or empty (then the scalars). Returns (new_mean, new_std,
-// saved [8, rows]).
+// saved [9, rows]).
 std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor& lam,
                                         const at::Tensor& q_mean, const at::Tensor& q_std,
                                         const at::Tensor& q_log_std, const at::Tensor& eps_rows, double eps_scalar,
@@ -114,8 +116,8 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       const V c_den = select(eta_ok, one / den_s, zero);
       const V c_num = select(eta_ok & e_pos, one / select(eta_ok, num, one), zero);
       const V c_mu = select(ratio_ok, one / (two * eta1 * select(ratio_ok, m, one)), zero);
-      const V saved_rows[kSaved] = {select(on, one, zero), s, select(on, eta, zero), r,
-                                    c_den, c_num, c_mu, eta1};
+      const V saved_rows[kSaved] = {select(on, one, zero), s, select(on, eta, zero), r, c_den,
+                                    c_num, c_mu, eta1, select(move, one, zero)};
       for (int k = 0; k < kSaved; ++k) L.put_row(saved_rows[k], SV + k * rows);
     });
   });

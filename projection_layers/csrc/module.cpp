@@ -27,7 +27,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("softmax_projection_backward", &softmax_projection_backward, "gradient w.r.t. logits");
   m.def("kl_diag_forward", &kl_diag_forward,
         "Sec. 3 diagonal: (mean, lam, q_mean, q_std, log q_std, eps rows or empty, eps, beta rows "
-        "or empty, beta, entropy) -> (mean, std, saved [8, rows])");
+        "or empty, beta, entropy) -> (mean, std, saved [9, rows])");
   m.def("kl_diag_backward", &kl_diag_backward,
         "(g_mean, g_std, mean, lam, q_mean, q_std, log q_std, new std, saved, entropy) -> "
         "(g_mean, g_lam)");
