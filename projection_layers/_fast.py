@@ -42,10 +42,11 @@ def _rows_and_bound(
 ) -> tuple[torch.Size, Tensor, Tensor | None, float]:
     """``x [..., k]`` as ``[rows, k]`` with its bound: one per row (a tensor), or one float.
 
-    Returns ``(batch, flat_x, flat_bound or None, scalar_bound)``.
+    Returns ``(batch, flat_x, flat_bound or None, scalar_bound)``; a bound that requires grad
+    is always expanded to rows, so that its gradient can flow.
     """
     k = x.shape[-1]
-    if isinstance(bound, Tensor) and bound.dim() > 0:
+    if isinstance(bound, Tensor) and (bound.dim() > 0 or bound.requires_grad):
         batch = torch.broadcast_shapes(x.shape[:-1], bound.shape)
         flat = x.expand(*batch, k).reshape(-1, k)
         return batch, flat, bound.to(x.dtype).expand(batch).reshape(-1).contiguous(), 0.0
@@ -347,3 +348,50 @@ def kl_diag_projection_fast(
             std_rows = refine(*(t[index] for t in flat), sub_eps, sub_beta)
             new_std = new_std.index_put((index,), std_rows)
     return new_mean.reshape(*batch, d), new_std.reshape(*batch, d)
+
+
+class _SoftmaxExactKernel(torch.autograd.Function):
+    """The exact soft-max projection (:class:`projection_layers.exact._BoundaryMixture`) on
+    ``[rows, n]`` logits in the fused CPU kernels (``csrc/softmax_exact.cpp``): the same bracketed
+    Newton steps on log alpha, and the implicit-function backward (also w.r.t. the bounds)."""
+
+    @staticmethod
+    def forward(ctx, logits, beta_rows, beta, steps: int, kernels: ModuleType, reference):
+        rows = _no_rows(logits.dtype) if beta_rows is None else beta_rows
+        out, log_r, v, slope = kernels.softmax_exact_forward(logits.contiguous(), rows, beta, steps)
+        ctx.kernels, ctx.reference, ctx.beta = kernels, reference, beta
+        ctx.save_for_backward(logits, beta_rows, out, log_r, v, slope)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        logits, beta_rows, out, log_r, v, slope = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph: the reference node is twice differentiable
+            with torch.enable_grad():
+                beta = beta_rows if beta_rows is not None else ctx.beta
+                ref = ctx.reference(logits, beta)
+                wanted = [logits] + ([beta_rows] if ctx.needs_input_grad[1] else [])
+                grads = torch.autograd.grad(ref, wanted, grad, create_graph=True, allow_unused=True)
+            g_beta = grads[1] if ctx.needs_input_grad[1] else None
+            return grads[0], g_beta, None, None, None, None
+        no_v = _no_rows(grad.dtype)
+        g_logits, g_beta = ctx.kernels.softmax_exact_backward(
+            grad.contiguous(), no_v, out, log_r, v, slope
+        )
+        return g_logits, (g_beta if ctx.needs_input_grad[1] else None), None, None, None, None
+
+
+def softmax_exact_fast(
+    logits: Tensor,
+    beta: float | Tensor,
+    steps: int,
+    reference: Callable[[Tensor, float | Tensor], Tensor],
+) -> Tensor | None:
+    """The exact soft-max projection as one fused node, or None without the kernels."""
+    kernels = kernels_for(logits)
+    if kernels is None:
+        return None
+    n = logits.shape[-1]
+    batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
+    out = _SoftmaxExactKernel.apply(flat, beta_rows, beta_f, steps, kernels, reference)
+    return out.reshape(*batch, n)

@@ -21,7 +21,13 @@ from types import ModuleType
 
 import torch
 
-SOURCES = ("module.cpp", "entropy_diag.cpp", "softmax.cpp", "kl_diag.cpp")  # + layout.h
+SOURCES = (  # and the header layout.h
+    "module.cpp",
+    "entropy_diag.cpp",
+    "softmax.cpp",
+    "softmax_exact.cpp",
+    "kl_diag.cpp",
+)
 _ISA_FLAGS = {
     "AVX512": ["-mavx512f", "-mavx512dq", "-mavx512vl", "-mavx512bw", "-mfma"],
     "AVX2": ["-mavx2", "-mfma"],

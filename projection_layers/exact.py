@@ -94,6 +94,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ._fast import softmax_exact_fast
 from ._ops import logaddexp, shrink_mean
 from .gaussian import kl_parts_log_std, whitened_kl_parts
 from .validation import is_plain_eager
@@ -312,6 +313,17 @@ def boundary_mix_with_uniform(logits: Tensor, min_entropy: float | Tensor) -> Te
     Returns:
         Log-probabilities ``[..., n]``.
     """
+    if is_plain_eager(logits):
+        fused = softmax_exact_fast(
+            logits, min_entropy, _steps("softmax", logits.dtype), _boundary_mixture
+        )
+        if fused is not None:
+            return fused
+    return _boundary_mixture(logits, min_entropy)
+
+
+def _boundary_mixture(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
+    """:func:`boundary_mix_with_uniform` as the :class:`_BoundaryMixture` node (eager ops)."""
     n = logits.shape[-1]
     beta = torch.as_tensor(min_entropy, dtype=logits.dtype, device=logits.device)
     batch = torch.broadcast_shapes(logits.shape[:-1], beta.shape)

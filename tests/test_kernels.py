@@ -76,6 +76,29 @@ def test_softmax_kernel_matches_eager(n, dtype, monkeypatch):
     _assert_close(kernel, eager, dtype)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n", [2, 6, 17, 64, 300])
+def test_exact_softmax_layer_uses_the_kernel_and_matches_eager(n, dtype, monkeypatch):
+    gen = torch.Generator().manual_seed(n)
+    z = (torch.randn(ROWS, n, generator=gen, dtype=torch.float64) * 3).to(dtype)
+    g = torch.randn(ROWS, n, generator=gen, dtype=torch.float64).to(dtype)
+    beta = (torch.rand(ROWS, generator=gen, dtype=torch.float64) * math.log(n)).to(dtype)
+
+    def run():
+        x, b = z.clone().requires_grad_(), beta.clone().requires_grad_()
+        out = PF.softmax_entropy_projection(x, b, exact=True)
+        return [out.detach(), *torch.autograd.grad(out, (x, b), g)]  # bounds get gradients too
+
+    kernel = run()
+    with monkeypatch.context() as m:
+        m.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        eager = run()
+    for k, e in zip(kernel, eager, strict=True):
+        assert torch.isfinite(k).all()
+        rtol = 1e-9 if dtype == torch.float64 else 1e-4
+        torch.testing.assert_close(k, e, rtol=rtol, atol=rtol * max(1.0, float(e.abs().max())))
+
+
 @pytest.mark.parametrize("equality", [False, True])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("d", SIZES)

@@ -16,7 +16,12 @@ namespace {
 // per-row scalars: active, s, eta, r, c_den, c_num, c_mu, eta1 (the backward's), and move (1 where
 // the mean step ran: the exact variant refines the other active rows)
 constexpr int kSaved = 9;
-}
+
+// |rho| below which exp(2 rho) is a normal number with room to spare (log of the largest /
+// smallest normal is about +-87.3 for float, +-708 for double)
+template <typename T>
+constexpr T kSafeHalfExp = sizeof(T) == 4 ? T(40) : T(350);
+}  // namespace
 
 // mean, lam, q_mean, q_std, q_log_std (log q_std, from torch's faster vectorised log): [rows, d];
 // eps_rows/beta_rows: [rows] or empty (then the scalars). Returns (new_mean, new_std,
@@ -73,13 +78,17 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
         e = beta - at::vec::maximum(h, zero);
       }
       // F3
-      V sum_x = zero;
+      V sum_x = zero, hi = zero, lo = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
         const V rj = L.col(rho, j) + s;
         L.set_col(rho, j, rj);
         sum_x = sum_x + L.keep(j, (two * rj).expm1(), T(0));
+        hi = at::vec::maximum(hi, L.keep(j, rj, T(0)));
+        lo = at::vec::minimum(lo, L.keep(j, rj, T(0)));
       }
       const V r = half * L.sum(sum_x);
+      hi = L.max(hi);
+      lo = zero - L.max(zero - lo);
       // F4
       const V kl = m + r + e;
       const V on = kl > eps;
@@ -90,17 +99,36 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       const V eta_raw = select(on, num / den_s, zero);
       const V eta_ok = on & (eta_raw > zero) & (eta_raw <= one);
       const V eta = select(on, at::vec::clamp(eta_raw, zero, one), half);
-      const V log_keep = (zero - eta).log1p(), log_eta = eta.log();
-      // F5
+      // F5: log_mix = log((1 - eta) + eta exp(2 rho)), the new std exp(lq + log_mix / 2) where
+      // active, exp(lam + s) elsewhere. Where exp(2 rho) is a normal number in every lane the
+      // mixture is summed directly (two non-negative terms: no cancellation) and the std is
+      // q_std sqrt(mix); otherwise (log-std gaps near the exponent range) the log-space
+      // logaddexp of the reference. Lanes of one kind skip the other's work.
+      const int lanes_off = on.zero_mask();
+      const bool none_on = lanes_off == (1 << lanes<T>()) - 1, any_off = lanes_off != 0;
+      const bool direct = ((hi < V(kSafeHalfExp<T>)) & (lo > V(-kSafeHalfExp<T>))).zero_mask() == 0;
       V sum_mix = zero;
-      for (int64_t j = 0; j < L.cols(); ++j) {
-        const V rj = L.col(rho, j);
-        const V b = log_eta + two * rj;
-        const V t = (zero - (log_keep - b).abs()).exp();
-        const V log_mix = at::vec::maximum(log_keep, b) + t.log1p();
-        const V out = select(on, L.col(lq, j) + half * log_mix, L.col(lm, j) + s).exp();
-        L.set_col(lq, j, out);  // lq now holds the new std
-        sum_mix = sum_mix + L.keep(j, select(on, log_mix, zero), T(0));
+      if (none_on) {
+        for (int64_t j = 0; j < L.cols(); ++j) L.set_col(lq, j, (L.col(lm, j) + s).exp());
+      } else if (direct) {
+        const V keep = one - eta;
+        for (int64_t j = 0; j < L.cols(); ++j) {
+          const V mix = at::vec::fmadd(eta, (two * L.col(rho, j)).exp(), keep);
+          V out = L.col(qs, j) * mix.sqrt();
+          if (any_off) out = select(on, out, (L.col(lm, j) + s).exp());
+          L.set_col(lq, j, out);  // lq now holds the new std
+          sum_mix = sum_mix + L.keep(j, select(on, mix.log(), zero), T(0));
+        }
+      } else {
+        const V log_keep = (zero - eta).log1p(), log_eta = eta.log();
+        for (int64_t j = 0; j < L.cols(); ++j) {
+          const V b = log_eta + two * L.col(rho, j);
+          const V t = (zero - (log_keep - b).abs()).exp();
+          const V log_mix = at::vec::maximum(log_keep, b) + t.log1p();
+          const V out = select(on, L.col(lq, j) + half * log_mix, L.col(lm, j) + s).exp();
+          L.set_col(lq, j, out);
+          sum_mix = sum_mix + L.keep(j, select(on, log_mix, zero), T(0));
+        }
       }
       const V e2 = zero - half * L.sum(sum_mix);
       // F6

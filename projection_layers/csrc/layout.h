@@ -186,11 +186,23 @@ struct RowLayout {
     x[r] = tmp[0];
   }
   // the row into b; the tail lanes get `fill` (pick a value the body can compute with safely)
+  // (vector copies: a libc memcpy call per row and buffer cost more than the row's arithmetic)
   void load(const T* X, T* b, T fill = T(0)) const {
-    std::memcpy(b, X + r * d, d * sizeof(T));
-    std::fill(b + d, b + n_cols * W, fill);
+    const T* src = X + r * d;
+    const int64_t full = tail == W ? n_cols : n_cols - 1;
+    for (int64_t j = 0; j < full; ++j) V::loadu(src + j * W).store(b + j * W);
+    if (full < n_cols) {
+      alignas(64) T t[W];
+      for (int k = 0; k < W; ++k) t[k] = k < tail ? src[full * W + k] : fill;
+      V::loadu(t).store(b + full * W);
+    }
   }
-  void store(const T* b, T* X) const { std::memcpy(X + r * d, b, d * sizeof(T)); }
+  void store(const T* b, T* X) const {
+    T* dst = X + r * d;
+    const int64_t full = tail == W ? n_cols : n_cols - 1;
+    for (int64_t j = 0; j < full; ++j) V::loadu(b + j * W).store(dst + j * W);
+    if (full < n_cols) V::loadu(b + full * W).store(dst + full * W, tail);
+  }
 };
 
 // Runs body(L, scratch) over all rows of a [rows, d] problem in the layout chosen by d, in

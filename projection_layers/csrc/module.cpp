@@ -16,6 +16,11 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor&, const at::Tensor&, c
                                          const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                          const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                          bool);
+std::vector<at::Tensor> softmax_exact_forward(const at::Tensor&, const at::Tensor&, double,
+                                              int64_t);
+std::vector<at::Tensor> softmax_exact_backward(const at::Tensor&, const at::Tensor&,
+                                               const at::Tensor&, const at::Tensor&,
+                                               const at::Tensor&, const at::Tensor&);
 }  // namespace projection_layers
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -25,6 +30,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("softmax_projection_forward", &softmax_projection_forward,
         "Sec. 6: (logits, beta rows or empty, beta, alpha cap) -> (out, log_p, alpha, gap)");
   m.def("softmax_projection_backward", &softmax_projection_backward, "gradient w.r.t. logits");
+  m.def("softmax_exact_forward", &softmax_exact_forward,
+        "exact Sec. 6: (logits, beta rows or empty, beta, newton steps) -> (out, log_r, v, slope)");
+  m.def("softmax_exact_backward", &softmax_exact_backward,
+        "(grad out, grad v rows or empty, out, log_r, v, slope) -> (grad logits, grad beta)");
   m.def("kl_diag_forward", &kl_diag_forward,
         "Sec. 3 diagonal: (mean, lam, q_mean, q_std, log q_std, eps rows or empty, eps, beta rows "
         "or empty, beta, entropy) -> (mean, std, saved [9, rows])");
