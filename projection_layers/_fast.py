@@ -256,11 +256,12 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
         ctx.save_for_backward(mean, lam, q_mean, q_std, q_log_std, new_std, saved)
         # rows where the KL bound is active and the mean kept: the closed form lands inside there
         inside = (saved[0] > 0) & (saved[8] == 0)
-        ctx.mark_non_differentiable(inside)
-        return new_mean, new_std, inside
+        eta = saved[2].clone()  # the closed-form eta2 (0 where inactive)
+        ctx.mark_non_differentiable(inside, eta)
+        return new_mean, new_std, inside, eta
 
     @staticmethod
-    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None, _g_inside: None):
+    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None, _g_inside: None, _g_eta: None):
         mean, lam, q_mean, q_std, q_log_std, new_std, saved = ctx.saved_tensors
         g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
         g_std = torch.zeros_like(new_std) if g_std is None else g_std
@@ -314,10 +315,11 @@ def kl_diag_projection_fast(
     fused node, or None where the kernels do not apply (not CPU float32/float64, or gradients
     wanted for q, eps or beta). ``reference(mean, lam)`` gives second derivatives.
 
-    ``refine(mean, lam, q_mean, q_std, eps, beta) -> std``, if given, recomputes the std of the
-    rows where the closed form lands strictly inside the KL bound (active, mean kept), on those
-    rows only (``[k, d]``; eps and beta ``[k]`` or floats): the exact-boundary variants use it,
-    since everywhere else their result is the closed form's.
+    ``refine(mean, lam, q_mean, q_std, eps, beta, eta, kernels) -> std``, if given, recomputes
+    the std of the rows where the closed form lands strictly inside the KL bound (active, mean
+    kept), on those rows only (``[k, d]``; eps and beta ``[k]`` or floats; eta ``[k]``: the
+    closed form's eta2 on those rows; kernels: the kernel module): the exact-boundary variants
+    use it, since everywhere else their result is the closed form's.
     """
     kernels = kernels_for(mean, lam, q_mean, q_std)
     if kernels is None:
@@ -337,7 +339,7 @@ def kl_diag_projection_fast(
         outs = reference(m.reshape(*batch, d), lm.reshape(*batch, d))
         return tuple(o.expand(*batch, d).reshape(-1, d) for o in outs)
 
-    new_mean, new_std, inside = _KLDiagProjectionKernel.apply(
+    new_mean, new_std, inside, eta = _KLDiagProjectionKernel.apply(
         *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, kernels, flat_reference
     )
     if refine is not None:
@@ -345,7 +347,7 @@ def kl_diag_projection_fast(
         if index.numel() > 0:
             sub_eps = eps_f if eps_rows is None else eps_rows[index]
             sub_beta = beta_f if beta_rows is None else beta_rows[index]
-            std_rows = refine(*(t[index] for t in flat), sub_eps, sub_beta)
+            std_rows = refine(*(t[index] for t in flat), sub_eps, sub_beta, eta[index], kernels)
             new_std = new_std.index_put((index,), std_rows)
     return new_mean.reshape(*batch, d), new_std.reshape(*batch, d)
 

@@ -27,6 +27,7 @@ SOURCES = (  # and the header layout.h
     "softmax.cpp",
     "softmax_exact.cpp",
     "kl_diag.cpp",
+    "kl_diag_exact.cpp",
 )
 _ISA_FLAGS = {
     "AVX512": ["-mavx512f", "-mavx512dq", "-mavx512vl", "-mavx512bw", "-mfma"],

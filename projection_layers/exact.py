@@ -65,7 +65,9 @@ that it is close to linear in the variable at both ends of the bracket:
   singular values of M and the root is found in float64 (no autograd).
 
 No data-dependent Python branching: the solvers are plain tensor code with a fixed step count,
-usable under ``torch.func.vmap``. Measured accuracy (sweeps over random and extreme inputs, and the
+usable under ``torch.func.vmap``. On CPU (float32/float64, plain eager mode) the diagonal KL layers
+run the fused closed form and refine only the rows where it lands inside, with the same root and
+correction fused as well (:func:`exact_diag_inside_std`, ``csrc/kl_diag_exact.cpp``). Measured accuracy (sweeps over random and extreme inputs, and the
 property tests): float64 entropy within 1e-14 of :math:`\beta`, KL within ~1e-12 relative of
 :math:`\epsilon`; float32 within its rounding (entropy ~4e-6, KL ~2e-4 relative).
 
@@ -88,6 +90,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from types import ModuleType
 from typing import NamedTuple
 
 import torch
@@ -96,7 +99,7 @@ from torch import Tensor
 
 from ._fast import softmax_exact_fast
 from ._ops import logaddexp, shrink_mean
-from .gaussian import kl_parts_log_std, whitened_kl_parts
+from .gaussian import LOG_2PI_E, kl_parts_log_std, whitened_kl_parts
 from .validation import is_plain_eager
 
 Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
@@ -449,6 +452,151 @@ def _safe_delta(delta: Tensor, log_eta: Tensor, log_gamma: Tensor, inside: Tenso
     return torch.where(inside & (delta.abs() <= scale), delta, torch.zeros_like(delta))
 
 
+def _corrected_log_std(
+    rho: Tensor,
+    q_log_std: Tensor,
+    target: Tensor,
+    log_eta: Tensor,
+    log_gamma: Tensor,
+    dlog: Tensor,
+    dc: Tensor,
+    inside: Tensor,
+) -> Tensor:
+    r"""The exact log-std at the detached root :math:`(\log\eta^*, \log(1-\eta^*))`, with one
+    differentiable Newton correction (value ~0, exact first derivative; ``dlog, dc`` from
+    :func:`_cov_correction`). Differentiable through ``rho`` (the log-std gap) and ``target``."""
+    a = torch.exp(log_eta.unsqueeze(-1) + 2.0 * rho)
+    log_s = (a + log_gamma.exp().unsqueeze(-1)).log()
+    c_star = 0.5 * (a - log_eta.exp().unsqueeze(-1) - log_s).sum(-1)
+    delta = _safe_delta(-(c_star - target) / dc, log_eta, log_gamma, inside)
+    return q_log_std + 0.5 * (log_s + delta.unsqueeze(-1) * dlog)
+
+
+def _entropy_shifted(lam: Tensor, q_log_std: Tensor, beta: float | Tensor) -> tuple[Tensor, Tensor]:
+    r"""Prop. 2's log-std :math:`\lambda + \max(0, -h)/d` for the bound
+    :math:`\mathcal H(q) - \beta` (the ops of ``kl._entropy_kl_diag``), and h."""
+    d = lam.shape[-1]
+    c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta
+    h = 0.5 * d * LOG_2PI_E + lam.sum(-1) - c
+    return lam + (torch.relu(-h) / d).unsqueeze(-1), h
+
+
+def _inside_terms(
+    mean: Tensor,
+    log_std: Tensor,
+    q_mean: Tensor,
+    q_log_std: Tensor,
+    eps: float | Tensor,
+    eta_lo: Tensor,
+    kernels: ModuleType,
+    correct: bool,
+) -> tuple[Tensor, Tensor, list[Tensor]]:
+    """``(rho, target, kernels.kl_diag_exact_root(...))`` on inside rows (see
+    :func:`exact_diag_inside_std`)."""
+    m, r, e = kl_parts_log_std(mean, log_std, q_mean, q_log_std)
+    rho = log_std - q_log_std
+    target = eps - m
+    with torch.no_grad():
+        root = kernels.kl_diag_exact_root(
+            (2.0 * rho).detach().contiguous(),
+            (r + e).detach().contiguous(),
+            target.detach().contiguous(),
+            eta_lo.contiguous(),
+            _steps("gaussian", mean.dtype),
+            correct,
+        )
+    return rho, target, root
+
+
+def _inside_std_graph(mean, lam, q_mean, q_std, eps, beta, eta_lo, entropy, kernels) -> Tensor:
+    """:func:`exact_diag_inside_std` as an autograd graph of tensor ops (second derivatives)."""
+    q_log_std = q_std.log()
+    log_std = _entropy_shifted(lam, q_log_std, beta)[0] if entropy else lam
+    rho, target, root = _inside_terms(mean, log_std, q_mean, q_log_std, eps, eta_lo, kernels, False)
+    log_eta, log_gamma, dlog, dc = root
+    inside = torch.ones_like(dc, dtype=torch.bool)
+    return _corrected_log_std(rho, q_log_std, target, log_eta, log_gamma, dlog, dc, inside).exp()
+
+
+class _InsideStd(torch.autograd.Function):
+    r""":func:`exact_diag_inside_std` as one node: the kernel computes the root and the correction's
+    terms, and the backward is that of :func:`_corrected_log_std` in closed form. With
+    :math:`y_j = g_j\sigma_j`, :math:`\bar\delta = \frac12\sum_j y_j\,\mathrm{dlog}_j`,
+    :math:`k = \bar\delta\,\partial\delta/\partial(t - c^*)`:
+    :math:`\bar a_j = \frac{y_j + k}{2 s_j} - \frac k2`, :math:`\bar\rho_j = 2a_j\bar a_j`,
+    :math:`\bar t = k` (so :math:`\bar\mu = -k(\mu - \mu_q)/\sigma_q^2`), and
+    :math:`\bar\lambda = \bar\rho - \frac1d\sum_j\bar\rho_j` where the entropy shift is active
+    (else :math:`\bar\rho`). Second derivatives: the graph of :func:`_inside_std_graph`."""
+
+    @staticmethod
+    def forward(ctx, mean, lam, q_mean, q_std, eps, beta, eta_lo, entropy, kernels):
+        q_log_std = q_std.log()
+        if entropy:
+            log_std, h = _entropy_shifted(lam, q_log_std, beta)
+            shift_on = (h < 0).to(lam.dtype)
+        else:
+            log_std, shift_on = lam, None
+        _, _, root = _inside_terms(mean, log_std, q_mean, q_log_std, eps, eta_lo, kernels, True)
+        _, _, dlog, _, z, a, s, k_delta = root
+        std = (q_log_std + z).exp()
+        ctx.args = (q_mean, q_std, eps, beta, eta_lo, entropy, kernels)
+        ctx.save_for_backward(mean, lam, q_log_std, std, dlog, a, s, k_delta, shift_on)
+        return std
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        mean, lam, q_log_std, std, dlog, a, s, k_delta, shift_on = ctx.saved_tensors
+        q_mean = ctx.args[0]
+        needs = ctx.needs_input_grad[:2]
+        if torch.is_grad_enabled():  # create_graph: differentiate the graph
+            wanted = [t for t, need in zip((mean, lam), needs, strict=True) if need]
+            with torch.enable_grad():
+                out = _inside_std_graph(mean, lam, *ctx.args)
+                grads = iter(
+                    torch.autograd.grad(out, wanted, grad, create_graph=True, allow_unused=True)
+                )
+            g_mean, g_lam = (next(grads) if need else None for need in needs)
+            return g_mean, g_lam, *([None] * 7)
+        y = grad * std
+        k = (k_delta * (0.5 * torch.linalg.vecdot(y, dlog))).unsqueeze(-1)
+        g_mean = g_lam = None
+        if needs[1]:
+            rho_bar = 2.0 * a * ((0.5 * (y + k)) / s - 0.5 * k)
+            g_lam = rho_bar
+            if shift_on is not None:
+                d = lam.shape[-1]
+                g_lam = rho_bar - (shift_on * (rho_bar.sum(-1) / d)).unsqueeze(-1)
+        if needs[0]:
+            g_mean = -k * (mean - q_mean) * torch.exp(-2.0 * q_log_std)
+        return g_mean, g_lam, *([None] * 7)
+
+
+def exact_diag_inside_std(
+    mean: Tensor,
+    lam: Tensor,
+    q_mean: Tensor,
+    q_std: Tensor,
+    eps: float | Tensor,
+    beta: float | Tensor,
+    eta_lo: Tensor,
+    entropy: bool,
+    kernels: ModuleType,
+) -> Tensor:
+    r"""The std of the exact diagonal projections on ``[k, d]`` rows that all land inside with the
+    closed form (KL active, mean kept), with the root from the fused CPU kernel.
+
+    ``entropy``: ``entropy_kl_projection`` (Prop. 2's shift of ``lam`` for ``beta`` first, as
+    ``kl._entropy_kl_diag``) or ``kl_projection`` (``beta`` unused). The same values and first
+    derivatives (w.r.t. ``mean`` and ``lam``) as :func:`dampen_exact_diag` on those rows, up to
+    rounding, without its closed form and case analysis: the caller
+    (:func:`~projection_layers._fast.kl_diag_projection_fast`) has them from the fused closed-form
+    kernel, including ``eta_lo``, the closed-form :math:`\eta_2` ``[k]``.
+    ``kernels.kl_diag_exact_root`` (``csrc/kl_diag_exact.cpp``) is :func:`_cov_root` followed by
+    :func:`_cov_correction` and the terms of :func:`_corrected_log_std`.
+    """
+    return _InsideStd.apply(mean, lam, q_mean, q_std, eps, beta, eta_lo, entropy, kernels)
+
+
 def dampen_exact_diag(
     mean: Tensor,
     log_std: Tensor,
@@ -490,12 +638,7 @@ def dampen_exact_diag(
         log_lam = 2.0 * rho
         log_eta, log_gamma = _cov_root(log_lam, r + e, target, eta2, inside)
         dlog, dc = _cov_correction(log_eta, log_gamma, log_lam, inside)
-    # at the detached root, one differentiable Newton correction (value ~0, exact 1st derivative)
-    a = torch.exp(log_eta.unsqueeze(-1) + 2.0 * rho)
-    log_s = (a + log_gamma.exp().unsqueeze(-1)).log()
-    c_star = 0.5 * (a - log_eta.exp().unsqueeze(-1) - log_s).sum(-1)
-    delta = _safe_delta(-(c_star - target) / dc, log_eta, log_gamma, inside)
-    exact_log_std = q_log_std + 0.5 * (log_s + delta.unsqueeze(-1) * dlog)
+    exact_log_std = _corrected_log_std(rho, q_log_std, target, log_eta, log_gamma, dlog, dc, inside)
     new_log_std = torch.where(inside.unsqueeze(-1), exact_log_std, closed_log_std)
     new_mean = shrink_mean(mean, q_mean, m, cov_kl, eps, move)
     return new_mean, new_log_std.exp()

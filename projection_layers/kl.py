@@ -43,7 +43,7 @@ from torch import Tensor
 from ._fast import kl_diag_projection_fast
 from ._ops import logaddexp, shrink_mean
 from .entropy import projected_log_std
-from .exact import dampen_exact_diag, dampen_exact_full
+from .exact import dampen_exact_diag, dampen_exact_full, exact_diag_inside_std
 from .gaussian import LOG_2PI_E, kl_parts_log_std, whitened_kl_parts
 from .validation import (
     as_bound,
@@ -181,15 +181,14 @@ def _kl_diag(
     return dampen(mean, lam, q_mean, q_std.log(), eps, _eta2_kl)
 
 
-def _refine_entropy_kl(mean, lam, q_mean, q_std, eps, beta) -> Tensor:
+def _refine_entropy_kl(mean, lam, q_mean, q_std, eps, beta, eta_lo, kernels) -> Tensor:
     """The exact variant's std on rows where the closed form lands inside (see
     :func:`~projection_layers._fast.kl_diag_projection_fast`)."""
-    eps_t, beta_t = as_bound(eps, mean), as_bound(beta, mean)
-    return _entropy_kl_diag(mean, lam, q_mean, q_std, eps_t, beta_t, True)[1]
+    return exact_diag_inside_std(mean, lam, q_mean, q_std, eps, beta, eta_lo, True, kernels)
 
 
-def _refine_kl(mean, lam, q_mean, q_std, eps, _beta) -> Tensor:
-    return _kl_diag(mean, lam, q_mean, q_std, as_bound(eps, mean), True)[1]
+def _refine_kl(mean, lam, q_mean, q_std, eps, beta, eta_lo, kernels) -> Tensor:
+    return exact_diag_inside_std(mean, lam, q_mean, q_std, eps, beta, eta_lo, False, kernels)
 
 
 def entropy_kl_projection(

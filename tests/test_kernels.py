@@ -12,6 +12,7 @@ import torch
 
 from projection_layers import _kernels
 from projection_layers import functional as PF
+from projection_layers.gaussian import kl_parts_log_std
 
 SIZES = [1, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 63, 64, 65, 100, 129]
 ROWS = 37  # not a multiple of any W: the last tile is partial
@@ -185,3 +186,128 @@ def test_kl_diag_kernel_passes_gradcheck_and_gradgradcheck(d):
     assert torch.autograd.gradgradcheck(fn, inputs)  # second order: the reference graph
     # gradients for one input only (the other a constant)
     assert torch.autograd.gradgradcheck(lambda lm: fn(mean.detach(), lm), (lam,))
+
+
+def _root_inputs(k, d, dtype, scale, seed):
+    """log lambda [k, d] (2x the log-std gaps; the first two rows at +-2 scale), c(1) = r + e as
+    the eager path computes it, targets spread over (0, c1), near 0 and near c1, and lower ends
+    eta_lo of the bracket (some 0)."""
+    gen = torch.Generator().manual_seed(seed)
+    log_lam = (torch.randn(k, d, generator=gen, dtype=torch.float64) * scale).to(dtype)
+    log_lam[0] = 2 * scale  # extreme rows: every log-std at +-scale
+    log_lam[1] = -2 * scale
+    zeros = torch.zeros_like(log_lam)
+    _, r, e = kl_parts_log_std(zeros, 0.5 * log_lam, zeros, zeros)
+    c1 = r + e
+    frac = torch.rand(k, generator=gen, dtype=torch.float64)
+    third = k // 3
+    frac[third : 2 * third] *= 1e-6  # near 0
+    frac[2 * third :] = 1 - 1e-6 * frac[2 * third :]  # near c1
+    target = c1 * frac.to(dtype)
+    eta_lo = (torch.rand(k, generator=gen, dtype=torch.float64) * 0.05).to(dtype)
+    eta_lo[::5] = 0.0
+    return log_lam.contiguous(), c1, target, eta_lo
+
+
+@pytest.mark.parametrize("scale", [0.3, 3.0, 20.0])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("d", [1, 2, 3, 7, 8, 9, 16, 17, 33, 64, 100])
+def test_kl_diag_exact_root_kernel_matches_cov_root(d, dtype, scale):
+    # the fused root of exact=True (csrc/kl_diag_exact.cpp) against exact._cov_root and
+    # exact._cov_correction, and its correction terms against exact._corrected_log_std
+    from projection_layers import exact
+
+    kernels = _kernels.kernels_for(torch.zeros(1, dtype=dtype))
+    log_lam, c1, target, eta_lo = _root_inputs(ROWS, d, dtype, scale, seed=d)
+    inside = torch.ones(ROWS, dtype=torch.bool)
+    log_eta, log_gamma = exact._cov_root(log_lam, c1, target, eta_lo, inside)
+    dlog, dc = exact._cov_correction(log_eta, log_gamma, log_lam, inside)
+    z = exact._corrected_log_std(
+        0.5 * log_lam, torch.zeros_like(log_lam), target, log_eta, log_gamma, dlog, dc, inside
+    )
+    steps = exact._steps("gaussian", dtype)
+    plain = kernels.kl_diag_exact_root(log_lam, c1, target, eta_lo, steps, False)
+    fused = kernels.kl_diag_exact_root(log_lam, c1, target, eta_lo, steps, True)
+    assert len(plain) == 4 and len(fused) == 8
+    # the root near c1 (1 - eta ~ 1e-6) with lambdas up to e^+-40 resolves 1 - eta from
+    # c1 - t, whose rounding it amplifies: the eager solver's digits to ~1e-9 there
+    rtol = (1e-10 if scale < 10 else 1e-8) if dtype == torch.float64 else 1e-4
+    for k, e in zip([*plain, *fused[:4], fused[4]], [log_eta, log_gamma, dlog, dc] * 2 + [z]):
+        assert torch.equal(torch.isfinite(k), torch.isfinite(e))
+        torch.testing.assert_close(k, e, rtol=rtol, atol=rtol, equal_nan=True)
+    assert torch.isfinite(fused[4]).all()
+    # the remaining correction terms: a = eta lambda, s = a + 1 - eta, dδ/d(t - c*) = 1/dc
+    a = torch.exp(log_eta.unsqueeze(-1) + log_lam)
+    torch.testing.assert_close(fused[5], a, rtol=rtol, atol=0)
+    torch.testing.assert_close(fused[6], a + log_gamma.exp().unsqueeze(-1), rtol=rtol, atol=0)
+    kept = fused[7] != 0
+    torch.testing.assert_close(fused[7][kept], 1 / dc[kept], rtol=rtol, atol=0)
+
+
+def test_kl_diag_exact_root_kernel_checks_its_arguments():
+    from projection_layers import exact
+
+    kernels = _kernels.kernels_for(torch.zeros(1))
+    log_lam, c1, target, eta_lo = _root_inputs(5, 3, torch.float32, 1.0, seed=0)
+    with pytest.raises(RuntimeError, match="c1"):
+        kernels.kl_diag_exact_root(log_lam, c1[:4], target, eta_lo, 4, False)
+    with pytest.raises(RuntimeError, match="target"):
+        kernels.kl_diag_exact_root(log_lam, c1, target.double(), eta_lo, 4, False)
+    assert exact._steps("gaussian", torch.float32) == 4
+
+
+@pytest.mark.parametrize("rule", ["entropy_kl", "kl"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("d", [1, 6, 17, 100])
+def test_exact_kl_diag_kernel_path_matches_eager_on_extreme_inputs(d, dtype, rule, monkeypatch):
+    # log-stds of +-20 (float64) / +-8 (float32) around q's: the refined rows in the kernel path
+    # (fused root and one-node correction) against dampen_exact_diag, values and gradients
+    (mean, lam, q_mean, q_std), (g_mean, g_std) = _kl_inputs(d, dtype, seed=7 * d, rows=64)
+    spread = 20.0 if dtype == torch.float64 else 8.0
+    lam = (lam.double() * 2 * spread).clamp(-spread, spread).to(dtype)
+    eps = torch.logspace(-3, 1, 64, dtype=dtype) * d
+
+    def run():
+        m, lm = mean.clone().requires_grad_(), lam.clone().requires_grad_()
+        if rule == "kl":
+            out = PF.kl_projection(m, lm, q_mean, q_std, eps, exact=True)
+        else:
+            out = PF.entropy_kl_projection(m, lm, q_mean, q_std, eps, 0.5 * eps, exact=True)
+        return [o.detach() for o in out], torch.autograd.grad(out, (m, lm), (g_mean, g_std))
+
+    out_k, grad_k = run()
+    with monkeypatch.context() as mp:
+        mp.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        out_e, grad_e = run()
+    for k, e in zip([*out_k, *grad_k], [*out_e, *grad_e], strict=True):
+        assert torch.isfinite(k).all()
+        rtol = 1e-10 if dtype == torch.float64 else 1e-4
+        torch.testing.assert_close(k, e, rtol=rtol, atol=rtol * max(1.0, float(e.abs().max())))
+
+
+@pytest.mark.parametrize("d", [1, 5, 40])
+def test_exact_kl_diag_kernel_path_gradients(d, monkeypatch):
+    # first derivatives: gradcheck; second: the same (approximate) ones as the eager path
+    (mean, lam, q_mean, q_std), _ = _kl_inputs(d, torch.float64, seed=200 + d, rows=11)
+    eps = torch.linspace(0.02, 0.4, 11, dtype=torch.float64) * d
+
+    def fn(m, lm):
+        return PF.entropy_kl_projection(m, lm, q_mean, q_std, eps, 0.5 * eps, exact=True)
+
+    inputs = (mean.clone().requires_grad_(), lam.clone().requires_grad_())
+    assert torch.autograd.gradcheck(fn, inputs)
+    assert torch.autograd.gradcheck(lambda lm: fn(mean, lm)[1], (inputs[1],))
+
+    def hvp():
+        m, lm = mean.clone().requires_grad_(), lam.clone().requires_grad_()
+        out = fn(m, lm)
+        loss = (out[0] * torch.cos(out[0])).sum() + (out[1] ** 2).sum()
+        g = torch.autograd.grad(loss, (m, lm), create_graph=True)
+        return torch.autograd.grad(sum(x.sin().sum() for x in g), (m, lm))
+
+    kernel = hvp()
+    with monkeypatch.context() as mp:
+        mp.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        eager = hvp()
+    for k, e in zip(kernel, eager, strict=True):
+        torch.testing.assert_close(k, e, rtol=1e-9, atol=1e-9)

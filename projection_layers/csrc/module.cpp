@@ -21,6 +21,8 @@ std::vector<at::Tensor> softmax_exact_forward(const at::Tensor&, const at::Tenso
 std::vector<at::Tensor> softmax_exact_backward(const at::Tensor&, const at::Tensor&,
                                                const at::Tensor&, const at::Tensor&,
                                                const at::Tensor&, const at::Tensor&);
+std::vector<at::Tensor> kl_diag_exact_root(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                           const at::Tensor&, int64_t, bool);
 }  // namespace projection_layers
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -40,4 +42,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("kl_diag_backward", &kl_diag_backward,
         "(g_mean, g_std, mean, lam, q_mean, q_std, log q_std, new std, saved, entropy) -> "
         "(g_mean, g_lam)");
+  m.def("kl_diag_exact_root", &kl_diag_exact_root,
+        "exact Sec. 3 diagonal root: (log_lam [k, d], c1 [k], target [k], eta_lo [k], "
+        "newton steps, correct) -> (log_eta, log_gamma, dlog [k, d], dc) and, if correct, "
+        "(z [k, d], a [k, d], s [k, d], k_delta): the terms of the differentiable correction");
 }
