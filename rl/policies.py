@@ -253,9 +253,7 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
         Where the bound already holds in every state of the batch both projections are the
         identity (Prop. 2: :math:`h \ge 0`; Sec. 6: :math:`\mathcal H(r) \ge \beta`), so the
         layer is skipped; the shortcut gives the same values and (first and second) derivatives,
-        since the layers select the unprojected branch there (checked in ``tests``). Without
-        gradients (rollouts) the soft-max layer always runs: its fused kernel costs less than
-        the check.
+        since the layers select the unprojected branch there (checked in ``tests``).
 
         Args:
             latent_pi: latent code of the actor ``[batch, latent_dim]``.
@@ -269,13 +267,9 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
         if isinstance(self.action_dist, CategoricalDistribution):
             logits = out
             if beta > 0.0:  # every soft-max distribution has entropy >= 0
-                if not th.is_grad_enabled():
-                    # rollouts: one fused projection costs less than checking first
+                log_p = th.log_softmax(out.detach(), dim=-1)
+                if -float(th.linalg.vecdot(log_p.exp(), log_p).max()) < beta:
                     logits = self.action_projection(out, min_entropy=beta)
-                else:
-                    log_p = th.log_softmax(out.detach(), dim=-1)
-                    if -float(th.linalg.vecdot(log_p.exp(), log_p).max()) < beta:
-                        logits = self.action_projection(out, min_entropy=beta)
             return self.action_dist.proba_distribution(action_logits=logits)
         log_std = self.log_std
         raw_entropy = 0.5 * log_std.shape[-1] * LOG_2PI_E + float(log_std.detach().sum())
