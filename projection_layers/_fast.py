@@ -149,7 +149,13 @@ def softmax_projection_fast(
     n = logits.shape[-1]
     kernels = kernels_for(logits)
     batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
-    if kernels is not None:
+    if kernels is not None and not (flat.requires_grad and torch.is_grad_enabled()):
+        # no graph to record: the kernel alone (an autograd.Function costs ~8 us per call)
+        rows = _no_rows(flat.dtype) if beta_rows is None else beta_rows
+        out = kernels.softmax_projection_forward(
+            flat.contiguous(), rows, beta_f, mixture_alpha_cap(flat.dtype)
+        )[0]
+    elif kernels is not None:
         out = _SoftmaxProjectionKernel.apply(flat, beta_rows, beta_f, kernels, reference)
     else:
         flat_beta = (
@@ -231,9 +237,14 @@ def entropy_projection_diag_fast(
     def flat_reference(x: Tensor) -> Tensor:
         return reference(x.reshape(*batch, d)).reshape(-1, d)
 
-    std = _EntropyProjectionDiagKernel.apply(
-        flat, bound_rows, bound_f, equality, kernels, flat_reference
-    )
+    if flat.requires_grad and torch.is_grad_enabled():
+        std = _EntropyProjectionDiagKernel.apply(
+            flat, bound_rows, bound_f, equality, kernels, flat_reference
+        )
+    else:  # no graph to record: the kernel alone
+        rows = _no_rows(flat.dtype) if bound_rows is None else bound_rows
+        offset = 0.5 * d * LOG_2PI_E
+        std = kernels.entropy_diag_forward(flat.contiguous(), rows, bound_f, offset, equality)[0]
     return std.reshape(*batch, d)
 
 

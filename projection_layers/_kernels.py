@@ -89,6 +89,6 @@ def kernels_for(*tensors: torch.Tensor) -> ModuleType | None:
     if not enabled():
         return None
     for t in tensors:
-        if t.device.type != "cpu" or t.dtype not in _DTYPES:
+        if not t.is_cpu or t.dtype not in _DTYPES:
             return None
     return _load()

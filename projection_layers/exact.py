@@ -67,9 +67,10 @@ that it is close to linear in the variable at both ends of the bracket:
 No data-dependent Python branching: the solvers are plain tensor code with a fixed step count,
 usable under ``torch.func.vmap``. On CPU (float32/float64, plain eager mode) the diagonal KL layers
 run the fused closed form and refine only the rows where it lands inside, with the same root and
-correction fused as well (:func:`exact_diag_inside_std`, ``csrc/kl_diag_exact.cpp``). Measured accuracy (sweeps over random and extreme inputs, and the
-property tests): float64 entropy within 1e-14 of :math:`\beta`, KL within ~1e-12 relative of
-:math:`\epsilon`; float32 within its rounding (entropy ~4e-6, KL ~2e-4 relative).
+correction fused as well (:func:`exact_diag_inside_std`, ``csrc/kl_diag_exact.cpp``). Measured
+accuracy (sweeps over random and extreme inputs, and the property tests): float64 entropy within
+1e-14 of :math:`\beta`, KL within ~1e-12 relative of :math:`\epsilon`; float32 within its rounding
+(entropy ~4e-6, KL ~2e-4 relative).
 
 Derivatives. Soft-max: a ``torch.autograd.Function`` whose backward applies the implicit function
 theorem in closed form, :math:`dv = -(\partial F/\partial v)^{-1}dF` with

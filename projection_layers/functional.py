@@ -16,7 +16,7 @@ from .gaussian import (
     kl_parts_diag,
 )
 from .kl import entropy_kl_inverse, entropy_kl_projection, kl_projection
-from .softmax import softmax_entropy, softmax_entropy_projection
+from .softmax import softmax_entropy, softmax_entropy_projection, softmax_min_entropy
 
 __all__ = [
     "LOG_2PI_E",
@@ -35,4 +35,5 @@ __all__ = [
     "kl_projection",
     "softmax_entropy",
     "softmax_entropy_projection",
+    "softmax_min_entropy",
 ]

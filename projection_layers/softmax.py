@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from ._fast import mixture_alpha_cap, softmax_projection_fast
+from ._kernels import kernels_for
 from ._ops import logaddexp
 from .exact import boundary_mix_with_uniform
 from .validation import _can_inspect, as_bound, is_plain_eager
@@ -34,6 +35,17 @@ def softmax_entropy(logits: Tensor) -> Tensor:
     r"""Entropy :math:`-\sum_i r_i\log r_i` of ``softmax(logits)``, ``[...]``, in log space."""
     log_p = torch.log_softmax(logits, dim=-1)
     return -(log_p.exp() * log_p).sum(-1)
+
+
+def softmax_min_entropy(logits: Tensor) -> float:
+    r""":math:`\min_s \mathcal H(\operatorname{softmax}(z_s))` over the rows of ``logits [..., n]``,
+    as a float, without gradient: one fused kernel call on CPU (a cheap test of whether a bound
+    binds anywhere in a batch), else eager ops."""
+    flat = logits.detach().reshape(-1, logits.shape[-1])
+    kernels = kernels_for(flat)
+    if kernels is not None:
+        return kernels.softmax_min_entropy(flat.contiguous())
+    return float(softmax_entropy(flat).min()) if flat.shape[0] else math.inf
 
 
 def _check_min_entropy(min_entropy: float | Tensor, n: int) -> None:

@@ -44,7 +44,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 from torch.distributions import Normal
 
 from projection_layers import GaussianEntropyProjection, SoftmaxEntropyProjection
-from projection_layers.functional import LOG_2PI_E, softmax_entropy
+from projection_layers.functional import LOG_2PI_E, softmax_entropy, softmax_min_entropy
 
 __all__ = [
     "ProjectedActorCriticPolicy",
@@ -267,8 +267,7 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
         if isinstance(self.action_dist, CategoricalDistribution):
             logits = out
             if beta > 0.0:  # every soft-max distribution has entropy >= 0
-                log_p = th.log_softmax(out.detach(), dim=-1)
-                if -float(th.linalg.vecdot(log_p.exp(), log_p).max()) < beta:
+                if softmax_min_entropy(out) < beta:
                     logits = self.action_projection(out, min_entropy=beta)
             return self.action_dist.proba_distribution(action_logits=logits)
         log_std = self.log_std

@@ -33,10 +33,17 @@ def test_softmax_fast_matches_reference(n, seed, scale, frac, dtype):
     beta = frac * math.log(n)
     y_fast, g_fast = _grad(lambda x: PF.softmax_entropy_projection(x, beta), z, g)
     y_ref, g_ref = _grad(lambda x: softmax_mod._reference(x, beta), z, g)
+    assert torch.isfinite(g_fast).all()
     tol = dict(rtol=1e-9, atol=1e-9) if dtype == torch.float64 else dict(rtol=1e-4, atol=1e-4)
+    if dtype == torch.float32:
+        # rows with 1 - alpha < 1e-3 amplify rounding by more than 1e3 in any implementation (the
+        # float32 results of the two then differ in their third digit): float64 covers them
+        log_p = torch.log_softmax(z.double(), -1)
+        alpha, active, _ = softmax_mod.softmax_mixture_weight(log_p, beta)
+        ok = ~(active & (1 - alpha < 1e-3))
+        y_fast, y_ref, g_fast, g_ref = (t[ok] for t in (y_fast, y_ref, g_fast, g_ref))
     torch.testing.assert_close(y_fast, y_ref, **tol)
     torch.testing.assert_close(g_fast, g_ref, **tol)
-    assert torch.isfinite(g_fast).all()
 
 
 def test_softmax_fast_broadcasts_per_state_bounds():

@@ -311,3 +311,37 @@ def test_exact_kl_diag_kernel_path_gradients(d, monkeypatch):
         eager = hvp()
     for k, e in zip(kernel, eager, strict=True):
         torch.testing.assert_close(k, e, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("n", [1, 2, 6, 17, 64, 100])
+def test_softmax_min_entropy_matches_eager(n, dtype, monkeypatch):
+    gen = torch.Generator().manual_seed(n)
+    for rows, scale in [(1, 1.0), (ROWS, 3.0), (ROWS, 1e4)]:
+        z = (torch.randn(rows, n, generator=gen, dtype=torch.float64) * scale).to(dtype)
+        expected = float(PF.softmax_entropy(z.double()).min())
+        got = PF.softmax_min_entropy(z)
+        with monkeypatch.context() as m:
+            m.setenv("PROJECTION_LAYERS_KERNELS", "0")
+            eager = PF.softmax_min_entropy(z)
+        tol = 1e-12 if dtype == torch.float64 else 1e-5
+        assert (
+            abs(got - expected) <= tol * max(1.0, math.log(n)) and abs(eager - expected) <= tol * 4
+        )
+    assert PF.softmax_min_entropy(torch.zeros(0, 3)) == math.inf
+
+
+def test_no_grad_calls_give_the_same_values():
+    # without a graph to record the layers call the kernels directly, skipping the autograd node
+    gen = torch.Generator().manual_seed(3)
+    z = torch.randn(ROWS, 6, generator=gen) * 3
+    lam = torch.randn(ROWS, 6, generator=gen)
+    with torch.no_grad():
+        free = [PF.softmax_entropy_projection(z, 1.0), PF.entropy_projection_diag(lam, 5.0)]
+    tracked = [
+        PF.softmax_entropy_projection(z.clone().requires_grad_(), 1.0),
+        PF.entropy_projection_diag(lam.clone().requires_grad_(), 5.0),
+    ]
+    for a, b in zip(free, tracked, strict=True):
+        assert b.requires_grad and not a.requires_grad
+        assert torch.equal(a, b.detach())

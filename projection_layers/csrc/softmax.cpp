@@ -126,3 +126,45 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
 }
 
 }  // namespace projection_layers
+
+namespace projection_layers {
+
+// min over rows of H(softmax(z)) (no gradient): the policies' test of whether the bound binds
+double softmax_min_entropy(const at::Tensor& logits) {
+  const int64_t rows = logits.size(0), n = logits.size(1);
+  auto entropy = at::empty({rows}, logits.options());
+  AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "softmax_min_entropy", [&] {
+    using T = scalar_t;
+    using V = Vectorized<T>;
+    const T* Z = logits.data_ptr<T>();
+    T* H = entropy.data_ptr<T>();
+    const T neg_inf = -std::numeric_limits<T>::infinity();
+    for_each_row_block<T>(rows, n, 2, [&](auto& L, T* scratch) {
+      T *z = L.buf(scratch, 0), *e = L.buf(scratch, 1);
+      L.load(Z, z);
+      V mx(neg_inf);
+      for (int64_t j = 0; j < L.cols(); ++j)
+        mx = at::vec::maximum(mx, L.keep(j, L.col(z, j), neg_inf));
+      mx = L.max(mx);
+      V se(0);
+      for (int64_t j = 0; j < L.cols(); ++j) {
+        const V ej = (L.col(z, j) - mx).exp();
+        L.set_col(e, j, ej);
+        se = se + L.keep(j, ej, T(0));
+      }
+      se = L.sum(se);
+      const V log_se = se.log(), inv_se = V(T(1)) / se;
+      CompensatedSum<T> neg_h;
+      for (int64_t j = 0; j < L.cols(); ++j)
+        neg_h.add(L.keep(j, L.col(e, j) * inv_se * ((L.col(z, j) - mx) - log_se), T(0)));
+      L.put_row(V(T(0)) - L.sum(neg_h.sum - neg_h.carry), H);
+    });
+    const T* h = H;
+    T lowest = h[0];
+    for (int64_t r = 1; r < rows; ++r) lowest = h[r] < lowest ? h[r] : lowest;
+    H[0] = lowest;
+  });
+  return rows > 0 ? entropy[0].item<double>() : std::numeric_limits<double>::infinity();
+}
+
+}  // namespace projection_layers
