@@ -54,10 +54,12 @@ def test_softmax_lands_on_the_bound_and_keeps_feasible_rows(n, seed, scale, frac
     assert (entropy >= beta - tol).all()
     active = PF.softmax_entropy(logits) < beta  # as the layer decides, in its dtype
     assert _amax(entropy[active] - beta) <= tol
-    # feasible rows are log_softmax(logits): the fused kernel computes it itself, so its rounding
-    # may differ from torch.log_softmax's by a few ulp (at most 6 measured; 8 allowed)
+    # feasible rows are log_softmax(logits): the fused kernel computes it itself, as
+    # (z - max z) - log sum exp(z - max z), so its rounding may differ from torch.log_softmax's by
+    # a few ulp of those intermediates (at most 1.7 measured; 8 allowed)
+    shifted = (logits - logits.max(-1, keepdim=True).values)[~active]
+    ulp = torch.finfo(dtype).eps * (shifted.abs() + math.log(n) + 1.0)
     ref = torch.log_softmax(logits, -1)[~active]
-    ulp = torch.finfo(dtype).eps * ref.abs().clamp_min(1.0)
     assert ((log_p[~active] - ref).abs() <= 8 * ulp).all()
     # the exact weight is at least the closed form's, so the entropy is at most the closed form's
     closed = _entropy64(PF.softmax_entropy_projection(logits, beta))
