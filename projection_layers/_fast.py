@@ -46,11 +46,25 @@ def _rows_and_bound(
     is always expanded to rows, so that its gradient can flow.
     """
     k = x.shape[-1]
-    if isinstance(bound, Tensor) and (bound.dim() > 0 or bound.requires_grad):
+    if _per_row(bound):
         batch = torch.broadcast_shapes(x.shape[:-1], bound.shape)
         flat = x.expand(*batch, k).reshape(-1, k)
-        return batch, flat, bound.to(x.dtype).expand(batch).reshape(-1).contiguous(), 0.0
-    return x.shape[:-1], x.reshape(-1, k), None, float(bound)
+    else:
+        batch, flat = x.shape[:-1], x.reshape(-1, k)
+    return (batch, flat, *_row_bound(bound, batch, x))
+
+
+def _per_row(bound: float | Tensor) -> bool:
+    return isinstance(bound, Tensor) and (bound.dim() > 0 or bound.requires_grad)
+
+
+def _row_bound(
+    bound: float | Tensor, batch: torch.Size, like: Tensor
+) -> tuple[Tensor | None, float]:
+    """A bound as ``[rows]`` (contiguous, in ``like``'s dtype) for ``batch``, or as a float."""
+    if _per_row(bound):
+        return bound.to(like.dtype).expand(batch).reshape(-1).contiguous(), 0.0
+    return None, float(bound)
 
 
 def _no_rows(dtype: torch.dtype) -> Tensor:
@@ -301,14 +315,6 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
                 ctx.entropy,
             )
         return g_m, g_l, *([None] * 9)
-
-
-def _row_bound(
-    bound: float | Tensor, batch: torch.Size, like: Tensor
-) -> tuple[Tensor | None, float]:
-    if isinstance(bound, Tensor) and bound.dim() > 0:
-        return bound.to(like.dtype).expand(batch).reshape(-1).contiguous(), 0.0
-    return None, float(bound)
 
 
 def kl_diag_projection_fast(

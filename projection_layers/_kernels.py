@@ -62,7 +62,7 @@ def build(
     try:
         built = Path(cpp_extension._get_build_directory(full_name, False), f"{full_name}.so")
         if not built.exists():  # a first build takes a while: say so, so no one thinks it hangs
-            log.warning("projection_layers: compiling the fused CPU kernels (%s; once, ~30 s)", isa)
+            log.warning("projection_layers: compiling the fused CPU kernels (%s; once, ~40 s)", isa)
         return cpp_extension.load(
             name=full_name,
             sources=[str(csrc / s) for s in sources],
