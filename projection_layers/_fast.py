@@ -179,29 +179,6 @@ def softmax_projection_fast(
     return out.reshape(*batch, n)
 
 
-class _EntropyProjectionDiagKernel(torch.autograd.Function):
-    """Prop. 1/2 (diagonal) on ``[rows, d]`` in the fused CPU kernels (``csrc/entropy_diag.cpp``;
-    the backward is that of :class:`_EntropyProjectionDiag`)."""
-
-    @staticmethod
-    def forward(ctx, lam, bound_rows, bound, equality, kernels: ModuleType, reference: Callable):
-        d = lam.shape[-1]
-        rows = _no_rows(lam.dtype) if bound_rows is None else bound_rows
-        offset = 0.5 * d * LOG_2PI_E
-        std, active = kernels.entropy_diag_forward(lam.contiguous(), rows, bound, offset, equality)
-        ctx.kernels, ctx.reference = kernels, reference
-        ctx.save_for_backward(lam, std, active)
-        return std
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        lam, std, active = ctx.saved_tensors
-        if torch.is_grad_enabled():
-            return _second_order(ctx.reference, lam, grad), None, None, None, None, None
-        g = ctx.kernels.entropy_diag_backward(grad.contiguous(), std, active)
-        return g, None, None, None, None, None
-
-
 class _EntropyProjectionDiag(torch.autograd.Function):
     r"""Prop. 1/2 for diagonal Gaussians, :math:`\sigma = \exp(\lambda + s)`, in one node.
 
@@ -247,17 +224,13 @@ def entropy_projection_diag_fast(
         return _EntropyProjectionDiag.apply(lam, shift, active, reference)
     d = lam.shape[-1]
     batch, flat, bound_rows, bound_f = _rows_and_bound(lam, bound)
-
-    def flat_reference(x: Tensor) -> Tensor:
-        return reference(x.reshape(*batch, d)).reshape(-1, d)
-
+    rows = _no_rows(flat.dtype) if bound_rows is None else bound_rows
+    offset = 0.5 * d * LOG_2PI_E
     if flat.requires_grad and torch.is_grad_enabled():
-        std = _EntropyProjectionDiagKernel.apply(
-            flat, bound_rows, bound_f, equality, kernels, flat_reference
-        )
+        # a C++ autograd node (csrc/autograd_nodes.cpp): the Python Function cost more than the
+        # kernels at RL batch sizes; its double backward is exact
+        std = kernels.entropy_diag_node(flat, rows, bound_f, offset, equality)
     else:  # no graph to record: the kernel alone
-        rows = _no_rows(flat.dtype) if bound_rows is None else bound_rows
-        offset = 0.5 * d * LOG_2PI_E
         std = kernels.entropy_diag_forward(flat.contiguous(), rows, bound_f, offset, equality)[0]
     return std.reshape(*batch, d)
 

@@ -28,6 +28,7 @@ SOURCES = (  # and the header layout.h
     "softmax_exact.cpp",
     "kl_diag.cpp",
     "kl_diag_exact.cpp",
+    "autograd_nodes.cpp",
 )
 _ISA_FLAGS = {
     "AVX512": ["-mavx512f", "-mavx512dq", "-mavx512vl", "-mavx512bw", "-mfma"],

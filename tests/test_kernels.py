@@ -126,6 +126,8 @@ def test_kernel_paths_pass_gradcheck(n):
     assert torch.autograd.gradcheck(
         lambda x: PF.entropy_projection_diag(x, bound), (lam.requires_grad_(),)
     )
+    # the C++ node's double backward (its own formula through the saved std)
+    assert torch.autograd.gradgradcheck(lambda x: PF.entropy_projection_diag(x, bound), (lam,))
 
 
 def _kl_inputs(d, dtype, seed, rows=ROWS):

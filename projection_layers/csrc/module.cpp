@@ -5,6 +5,7 @@ namespace projection_layers {
 std::vector<at::Tensor> entropy_diag_forward(const at::Tensor&, const at::Tensor&, double, double,
                                              bool);
 at::Tensor entropy_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&);
+at::Tensor entropy_diag_node(const at::Tensor&, const at::Tensor&, double, double, bool);
 std::vector<at::Tensor> softmax_projection_forward(const at::Tensor&, const at::Tensor&, double,
                                                    double);
 at::Tensor softmax_projection_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
@@ -30,6 +31,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   using namespace projection_layers;
   m.def("entropy_diag_forward", &entropy_diag_forward, "Prop. 1/2 diagonal: (lam, bound rows or empty, bound, offset, equality) -> (std, active)");
   m.def("entropy_diag_backward", &entropy_diag_backward, "gradient w.r.t. lam");
+  m.def("entropy_diag_node", &entropy_diag_node,
+        "the std of entropy_diag_forward as a C++ autograd node (exact double backward)");
   m.def("softmax_projection_forward", &softmax_projection_forward,
         "Sec. 6: (logits, beta rows or empty, beta, alpha cap) -> (out, log_p, alpha, gap)");
   m.def("softmax_projection_backward", &softmax_projection_backward, "gradient w.r.t. logits");
