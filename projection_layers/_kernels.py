@@ -1,7 +1,7 @@
 """Loads the fused CPU kernels of ``projection_layers/csrc`` (compiled on first use).
 
 The kernels are a C++ extension built with :func:`torch.utils.cpp_extension.load` the first time
-a projection runs on CPU (about half a minute; the build is cached under
+a projection runs on CPU (about a minute on 2 cores; the build is cached under
 ``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``, and redone only when a source
 changes). It is compiled for the vector instruction set torch itself uses on this CPU (AVX2 or
 AVX-512). Without a C++ compiler, or with ``PROJECTION_LAYERS_KERNELS=0``, the projections run
@@ -63,7 +63,9 @@ def build(
     try:
         built = Path(cpp_extension._get_build_directory(full_name, False), f"{full_name}.so")
         if not built.exists():  # a first build takes a while: say so, so no one thinks it hangs
-            log.warning("projection_layers: compiling the fused CPU kernels (%s; once, ~40 s)", isa)
+            log.warning(
+                "projection_layers: compiling the fused CPU kernels (%s; once, about a minute)", isa
+            )
         return cpp_extension.load(
             name=full_name,
             sources=[str(csrc / s) for s in sources],
