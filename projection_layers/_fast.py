@@ -1,16 +1,20 @@
-"""Fused forward/backward for the two projections that sit on RL hot paths.
+"""Fused forward/backward nodes for the projections on RL and search hot paths.
 
-:func:`softmax_projection_fast` and :func:`entropy_projection_diag_fast` compute exactly the maps of
-:mod:`projection_layers.softmax` and :mod:`projection_layers.entropy`, but as one autograd node
-each, with hand-derived backward passes, so that a call costs a few tensor passes instead of the
-dozens of small ops (and ``torch.where`` on both sides of every branch) that the reference graph
-records. On CPU (float32/float64) each node runs one fused C++ kernel per direction
+:func:`softmax_projection_fast`, :func:`entropy_projection_diag_fast`,
+:func:`kl_diag_projection_fast` and :func:`softmax_exact_fast` compute exactly the maps of
+:mod:`projection_layers.softmax`, :mod:`~projection_layers.entropy`, :mod:`~projection_layers.kl`
+(diagonal) and :mod:`~projection_layers.exact`, but as one autograd node each, with hand-derived
+backward passes, so that a call costs a few tensor passes instead of the dozens of small ops (and
+``torch.where`` on both sides of every branch) that the reference graph records. On CPU
+(float32/float64) each node runs one fused C++ kernel per direction
 (:mod:`projection_layers._kernels`, SIMD across or along rows); elsewhere, or without the
-kernels, it runs the eager tensor ops below (same results up to rounding). Where a second
-derivative is requested (``create_graph=True``, as in TRPO's Fisher-vector products) the
-backward differentiates the reference graph instead, so higher derivatives are those of the
-reference implementation. Inside ``torch.func`` transforms and ``torch.compile`` the callers use
-the reference implementation directly.
+kernels, the soft-max and entropy nodes run the eager tensor ops below and the others the
+reference (same results up to rounding). Where a second derivative is requested
+(``create_graph=True``, as in TRPO's Fisher-vector products) the backward differentiates the
+reference graph instead, so higher derivatives are those of the reference implementation; the
+entropy layer's C++ node (``csrc/autograd_nodes.cpp``) differentiates its own exact formula.
+Calls that record no graph run the kernels without a node. Inside ``torch.func`` transforms and
+``torch.compile`` the callers use the reference implementation directly.
 """
 
 from __future__ import annotations
