@@ -37,6 +37,13 @@ def entropy_shift(lam: Tensor, min_entropy: float | Tensor, equality: bool = Fal
     return -h / d if equality else torch.relu(-h) / d
 
 
+def entropy_loss_shift(lam: Tensor, q_log_std: Tensor, beta: float | Tensor) -> Tensor:
+    r"""Prop. 2's shift for the bound of Eq. 3, :math:`\mathcal H(\pi) \ge \mathcal H(q) - \beta`,
+    with q diagonal (or its Cholesky diagonal) given by ``q_log_std [..., d]``; ``[...]``."""
+    d = lam.shape[-1]
+    return entropy_shift(lam, 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta)
+
+
 def projected_log_std(lam: Tensor, min_entropy: float | Tensor, equality: bool = False) -> Tensor:
     r"""Log-stds :math:`\lambda_i + s` of the projected diagonal Gaussian, ``[..., d]``."""
     return lam + entropy_shift(lam, min_entropy, equality).unsqueeze(-1)

@@ -100,7 +100,8 @@ from torch import Tensor
 
 from ._fast import softmax_exact_fast
 from ._ops import logaddexp, shrink_mean
-from .gaussian import LOG_2PI_E, kl_parts_log_std, whitened_kl_parts
+from .entropy import entropy_loss_shift
+from .gaussian import kl_parts_log_std, whitened_kl_parts
 from .validation import is_plain_eager
 
 Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
@@ -473,15 +474,6 @@ def _corrected_log_std(
     return q_log_std + 0.5 * (log_s + delta.unsqueeze(-1) * dlog)
 
 
-def _entropy_shifted(lam: Tensor, q_log_std: Tensor, beta: float | Tensor) -> tuple[Tensor, Tensor]:
-    r"""Prop. 2's log-std :math:`\lambda + \max(0, -h)/d` for the bound
-    :math:`\mathcal H(q) - \beta` (the ops of ``kl._entropy_kl_diag``), and h."""
-    d = lam.shape[-1]
-    c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta
-    h = 0.5 * d * LOG_2PI_E + lam.sum(-1) - c
-    return lam + (torch.relu(-h) / d).unsqueeze(-1), h
-
-
 def _inside_terms(
     mean: Tensor,
     log_std: Tensor,
@@ -512,7 +504,7 @@ def _inside_terms(
 def _inside_std_graph(mean, lam, q_mean, q_std, eps, beta, eta_lo, entropy, kernels) -> Tensor:
     """:func:`exact_diag_inside_std` as an autograd graph of tensor ops (second derivatives)."""
     q_log_std = q_std.log()
-    log_std = _entropy_shifted(lam, q_log_std, beta)[0] if entropy else lam
+    log_std = lam + entropy_loss_shift(lam, q_log_std, beta).unsqueeze(-1) if entropy else lam
     rho, target, root = _inside_terms(mean, log_std, q_mean, q_log_std, eps, eta_lo, kernels, False)
     log_eta, log_gamma, dlog, dc = root
     inside = torch.ones_like(dc, dtype=torch.bool)
@@ -533,8 +525,8 @@ class _InsideStd(torch.autograd.Function):
     def forward(ctx, mean, lam, q_mean, q_std, eps, beta, eta_lo, entropy, kernels):
         q_log_std = q_std.log()
         if entropy:
-            log_std, h = _entropy_shifted(lam, q_log_std, beta)
-            shift_on = (h < 0).to(lam.dtype)
+            shift = entropy_loss_shift(lam, q_log_std, beta)
+            log_std, shift_on = lam + shift.unsqueeze(-1), (shift > 0).to(lam.dtype)
         else:
             log_std, shift_on = lam, None
         _, _, root = _inside_terms(mean, log_std, q_mean, q_log_std, eps, eta_lo, kernels, True)

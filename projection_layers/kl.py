@@ -42,9 +42,9 @@ from torch import Tensor
 
 from ._fast import kl_diag_projection_fast
 from ._ops import logaddexp, shrink_mean
-from .entropy import projected_log_std
+from .entropy import entropy_loss_shift
 from .exact import dampen_exact_diag, dampen_exact_full, exact_diag_inside_std
-from .gaussian import LOG_2PI_E, kl_parts_log_std, whitened_kl_parts
+from .gaussian import kl_parts_log_std, whitened_kl_parts
 from .validation import (
     as_bound,
     check_cholesky_diagonal,
@@ -165,10 +165,8 @@ def _entropy_kl_diag(
     exact: bool,
 ) -> tuple[Tensor, Tensor]:
     """Diagonal :func:`entropy_kl_projection` as eager tensor ops (the reference)."""
-    d = q_mean.shape[-1]
     q_log_std = q_std.log()
-    c = 0.5 * d * LOG_2PI_E + q_log_std.sum(-1) - beta
-    log_std = projected_log_std(lam, c)
+    log_std = lam + entropy_loss_shift(lam, q_log_std, beta).unsqueeze(-1)
     dampen = dampen_exact_diag if exact else _dampen_diag
     return dampen(mean, log_std, q_mean, q_log_std, eps, _eta2_entropy_kl)
 
@@ -231,7 +229,6 @@ def entropy_kl_projection(
     diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
     eps_t = as_bound(eps, q_mean)
     beta_t = as_bound(beta, q_mean)
-    d = q_mean.shape[-1]
     if diagonal:
         if is_plain_eager(mean_param):
             fused = kl_diag_projection_fast(
@@ -249,8 +246,8 @@ def entropy_kl_projection(
                 return fused
         return _entropy_kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, beta_t, exact)
     q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
-    c = 0.5 * d * LOG_2PI_E + q_log_diag.sum(-1) - beta_t
-    log_diag = projected_log_std(torch.diagonal(tril_param, dim1=-2, dim2=-1), c)
+    lam = torch.diagonal(tril_param, dim1=-2, dim2=-1)
+    log_diag = lam + entropy_loss_shift(lam, q_log_diag, beta_t).unsqueeze(-1)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
     dampen_full = dampen_exact_full if exact else _dampen_full
     return dampen_full(
