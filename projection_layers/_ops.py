@@ -20,6 +20,19 @@ def shrink_mean(
     return q_mean + eta1.unsqueeze(-1) * (mean - q_mean)
 
 
+def interpolate_log_std(log_std: Tensor, q_log_std: Tensor, eta2: Tensor, active: Tensor) -> Tensor:
+    r"""Step 1 of Sec. 3 for diagonal covariances, in log-std space: :math:`\log\sigma'` with
+    :math:`\sigma'^2 = (1-\eta_2)\sigma_q^2 + \eta_2\sigma^2` where ``active``, else ``log_std``.
+
+    Computed relative to :math:`\sigma_q^2` with :func:`logaddexp`, on safe operands (eta2 = 1/2
+    in inactive rows), so log-std gaps of :math:`\pm 40` stay finite and inactive rows get zero
+    gradients.
+    """
+    eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5)).unsqueeze(-1)
+    log_mix = logaddexp(torch.log1p(-eta2_s), eta2_s.log() + 2.0 * (log_std - q_log_std))
+    return torch.where(active.unsqueeze(-1), q_log_std + 0.5 * log_mix, log_std)
+
+
 def logaddexp(a: Tensor, b: Tensor) -> Tensor:
     r""":math:`\log(e^a + e^b)` with finite first *and second* derivatives for any finite inputs.
 

@@ -99,7 +99,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._fast import softmax_exact_fast
-from ._ops import logaddexp, shrink_mean
+from ._ops import interpolate_log_std, shrink_mean
 from .entropy import entropy_loss_shift
 from .gaussian import kl_parts_log_std, whitened_kl_parts
 from .validation import is_plain_eager
@@ -618,10 +618,8 @@ def dampen_exact_diag(
     m, r, e = kl_parts_log_std(mean, log_std, q_mean, q_log_std)
     active = (m + r + e) > eps
     eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
-    eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5)).unsqueeze(-1)
+    closed_log_std = interpolate_log_std(log_std, q_log_std, eta2, active)
     rho = log_std - q_log_std
-    log_mix = logaddexp(torch.log1p(-eta2_s), eta2_s.log() + 2.0 * rho)
-    closed_log_std = torch.where(active.unsqueeze(-1), q_log_std + 0.5 * log_mix, log_std)
     _, r2, e2 = kl_parts_log_std(mean, closed_log_std, q_mean, q_log_std)
     cov_kl = r2 + e2
     move = active & (m > eps - cov_kl)

@@ -41,7 +41,7 @@ import torch
 from torch import Tensor
 
 from ._fast import kl_diag_projection_fast
-from ._ops import logaddexp, shrink_mean
+from ._ops import interpolate_log_std, shrink_mean
 from .entropy import entropy_loss_shift
 from .exact import dampen_exact_diag, dampen_exact_full, exact_diag_inside_std
 from .gaussian import kl_parts_log_std, whitened_kl_parts
@@ -96,11 +96,7 @@ def _dampen_diag(
     m, r, e = kl_parts_log_std(mean, log_std, q_mean, q_log_std)
     active = (m + r + e) > eps
     eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
-    # log of (1 - eta2) sigma_q^2 + eta2 sigma^2, relative to sigma_q^2, on safe operands
-    eta2_s = torch.where(active, eta2, torch.full_like(eta2, 0.5)).unsqueeze(-1)
-    rho = log_std - q_log_std
-    log_mix = logaddexp(torch.log1p(-eta2_s), eta2_s.log() + 2.0 * rho)
-    new_log_std = torch.where(active.unsqueeze(-1), q_log_std + 0.5 * log_mix, log_std)
+    new_log_std = interpolate_log_std(log_std, q_log_std, eta2, active)
     m2, r2, e2 = kl_parts_log_std(mean, new_log_std, q_mean, q_log_std)
     new_mean = _mean_step(mean, q_mean, m, r2 + e2, eps, active)
     return new_mean, new_log_std.exp()
