@@ -75,7 +75,12 @@ def check_eps_beta(eps: float | Tensor, beta: float | Tensor) -> None:
 
 def check_cholesky_diagonal(name: str, diag: Tensor) -> None:
     """Raise ``ValueError`` if a Cholesky diagonal (or a std) is not positive and finite."""
-    if _can_inspect(diag) and not bool(((diag > 0) & torch.isfinite(diag)).all()):
+    if not _can_inspect(diag) or diag.numel() == 0:
+        return
+    # one reduction pass (this runs on every call, and four passes cost as much as a fused
+    # projection); a NaN makes both extremes NaN, which fails both comparisons
+    lo, hi = torch.aminmax(diag)
+    if not bool((lo > 0) & (hi < float("inf"))):
         bad = diag[~((diag > 0) & torch.isfinite(diag))].flatten()[:3].tolist()
         raise ValueError(
             f"{name} must have a positive, finite diagonal (allowed range (0, inf)); "
