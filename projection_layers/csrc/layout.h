@@ -163,21 +163,47 @@ struct RowLayout {
   V keep(int64_t j, const V& x, T fill) const {
     return (j == n_cols - 1 && tail < W) ? select(tail_mask, x, V(fill)) : x;
   }
-  // horizontal reductions, pairwise over the lanes (at::vec's generic vec_reduce_all loops over
-  // the lanes with one vector op each, which dominated row mode)
-  V sum(const V& acc) const {
-    alignas(64) T x[W];
-    acc.store(x);
-    for (int w = W / 2; w > 0; w /= 2)
-      for (int k = 0; k < w; ++k) x[k] += x[k + w];
-    return V(x[0]);
+  // horizontal reductions, pairwise over the lanes (lane k + W/2 into lane k, then W/4, ...),
+  // the result in every lane. With AVX2/AVX-512 a butterfly of in-register shuffles (the
+  // store-and-reload of the generic version cost more than a row's arithmetic at d = 64); the
+  // same pairing, so the same rounding, as the generic fallback.
+  V sum(const V& acc) const { return butterfly(acc, [](auto a, auto b) { return a + b; }); }
+  V max(const V& acc) const {  // NaN-propagating, as at::vec::maximum
+    return butterfly(acc, [](auto a, auto b) { return at::vec::maximum(a, b); });
   }
-  V max(const V& acc) const {
+  template <typename Op>
+  static V butterfly(const V& acc, const Op& op) {
+#if defined(CPU_CAPABILITY_AVX512)
+    if constexpr (sizeof(T) == 4) {
+      __m512 x = acc;
+      x = op(V(x), V(_mm512_shuffle_f32x4(x, x, _MM_SHUFFLE(1, 0, 3, 2))));
+      x = op(V(x), V(_mm512_shuffle_f32x4(x, x, _MM_SHUFFLE(2, 3, 0, 1))));
+      x = op(V(x), V(_mm512_permute_ps(x, _MM_SHUFFLE(1, 0, 3, 2))));
+      return op(V(x), V(_mm512_permute_ps(x, _MM_SHUFFLE(2, 3, 0, 1))));
+    } else {
+      __m512d x = acc;
+      x = op(V(x), V(_mm512_shuffle_f64x2(x, x, _MM_SHUFFLE(1, 0, 3, 2))));
+      x = op(V(x), V(_mm512_shuffle_f64x2(x, x, _MM_SHUFFLE(2, 3, 0, 1))));
+      return op(V(x), V(_mm512_permute_pd(x, 0x55)));
+    }
+#elif defined(CPU_CAPABILITY_AVX2)
+    if constexpr (sizeof(T) == 4) {
+      __m256 x = acc;
+      x = op(V(x), V(_mm256_permute2f128_ps(x, x, 1)));
+      x = op(V(x), V(_mm256_permute_ps(x, _MM_SHUFFLE(1, 0, 3, 2))));
+      return op(V(x), V(_mm256_permute_ps(x, _MM_SHUFFLE(2, 3, 0, 1))));
+    } else {
+      __m256d x = acc;
+      x = op(V(x), V(_mm256_permute2f128_pd(x, x, 1)));
+      return op(V(x), V(_mm256_permute_pd(x, 0x5)));
+    }
+#else
     alignas(64) T x[W];
     acc.store(x);
     for (int w = W / 2; w > 0; w /= 2)
-      for (int k = 0; k < w; ++k) x[k] = (x[k] < x[k + w] || x[k + w] != x[k + w]) ? x[k + w] : x[k];
+      for (int k = 0; k < w; ++k) x[k] = op(V(x[k]), V(x[k + w])).operator[](0);
     return V(x[0]);
+#endif
   }
   V row(const T* x) const { return V(x[r]); }
   void put_row(const V& v, T* x) const {
