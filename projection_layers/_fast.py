@@ -38,7 +38,13 @@ def mixture_alpha_cap(dtype: torch.dtype) -> float:
     Capping alpha below the closed form only mixes in more of the uniform distribution, which
     raises the entropy (it is non-increasing in alpha), so the bound still holds.
     """
-    return 1.0 - 64 * torch.finfo(dtype).eps
+    cap = _ALPHA_CAP.get(dtype)
+    if cap is None:  # torch.finfo costs as much as a small kernel call: once per dtype
+        cap = _ALPHA_CAP[dtype] = 1.0 - 64 * torch.finfo(dtype).eps
+    return cap
+
+
+_ALPHA_CAP: dict[torch.dtype, float] = {}
 
 
 def _rows_and_bound(
@@ -166,6 +172,18 @@ def softmax_projection_fast(
     """
     n = logits.shape[-1]
     kernels = kernels_for(logits)
+    if (
+        kernels is not None
+        and logits.dim() == 2
+        and not isinstance(beta, Tensor)
+        and not (logits.requires_grad and torch.is_grad_enabled())
+    ):  # the rollout case (one state, a float bound, no graph): skip the reshapes below
+        return kernels.softmax_projection_forward(
+            logits.contiguous(),
+            _no_rows(logits.dtype),
+            float(beta),
+            mixture_alpha_cap(logits.dtype),
+        )[0]
     batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
     if kernels is not None and not (flat.requires_grad and torch.is_grad_enabled()):
         # no graph to record: the kernel alone (an autograd.Function costs ~8 us per call)

@@ -4,9 +4,9 @@ The kernels are a C++ extension built with :func:`torch.utils.cpp_extension.load
 a projection runs on CPU (about a minute on 2 cores; the build is cached under
 ``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``, and redone only when a source
 changes). It is compiled for the vector instruction set torch itself uses on this CPU (AVX2 or
-AVX-512). Without a C++ compiler, or with ``PROJECTION_LAYERS_KERNELS=0``, the projections run
-as eager PyTorch (same results up to rounding, slower); a failed build warns once and falls back
-the same way.
+AVX-512). Without a C++ compiler, or with ``PROJECTION_LAYERS_KERNELS=0`` (read at the first
+projection; :func:`set_enabled` switches at run time), the projections run as eager PyTorch (same
+results up to rounding, slower); a failed build warns once and falls back the same way.
 """
 
 from __future__ import annotations
@@ -38,9 +38,26 @@ _DTYPES = (torch.float32, torch.float64)
 log = logging.getLogger(__name__)
 
 
+_ENABLED: bool | None = None  # None: not read yet
+
+
 def enabled() -> bool:
-    """False when the environment variable ``PROJECTION_LAYERS_KERNELS=0`` asks for eager ops."""
-    return os.environ.get("PROJECTION_LAYERS_KERNELS", "1") != "0"
+    """False when the environment variable ``PROJECTION_LAYERS_KERNELS=0`` asks for eager ops.
+
+    The variable is read once, at the first projection (looking it up costs a few microseconds,
+    which a policy pays at every environment step); :func:`set_enabled` switches at run time.
+    """
+    global _ENABLED
+    if _ENABLED is None:
+        _ENABLED = os.environ.get("PROJECTION_LAYERS_KERNELS", "1") != "0"
+    return _ENABLED
+
+
+def set_enabled(value: bool | None) -> None:
+    """Use the fused kernels (True) or eager PyTorch (False) from now on; None re-reads
+    ``PROJECTION_LAYERS_KERNELS`` at the next projection."""
+    global _ENABLED
+    _ENABLED = None if value is None else bool(value)
 
 
 def build(

@@ -16,7 +16,12 @@ from .gaussian import (
     kl_parts_diag,
 )
 from .kl import entropy_kl_inverse, entropy_kl_projection, kl_projection
-from .softmax import softmax_entropy, softmax_entropy_projection, softmax_min_entropy
+from .softmax import (
+    softmax_entropy,
+    softmax_entropy_projection,
+    softmax_min_entropy,
+    softmax_projected_logits,
+)
 
 __all__ = [
     "LOG_2PI_E",
@@ -36,4 +41,5 @@ __all__ = [
     "softmax_entropy",
     "softmax_entropy_projection",
     "softmax_min_entropy",
+    "softmax_projected_logits",
 ]

@@ -41,11 +41,45 @@ def softmax_min_entropy(logits: Tensor) -> float:
     r""":math:`\min_s \mathcal H(\operatorname{softmax}(z_s))` over the rows of ``logits [..., n]``,
     as a float, without gradient: one fused kernel call on CPU (a cheap test of whether a bound
     binds anywhere in a batch), else eager ops."""
-    flat = logits.detach().reshape(-1, logits.shape[-1])
-    kernels = kernels_for(flat)
-    if kernels is not None:
+    kernels = kernels_for(logits)
+    if kernels is not None:  # the kernel only reads the data: no graph is recorded
+        flat = logits if logits.dim() == 2 else logits.reshape(-1, logits.shape[-1])
         return kernels.softmax_min_entropy(flat.contiguous())
+    flat = logits.detach().reshape(-1, logits.shape[-1])
     return float(softmax_entropy(flat).min()) if flat.shape[0] else math.inf
+
+
+def softmax_projected_logits(logits: Tensor, min_entropy: float) -> Tensor:
+    r"""Logits of the Sec. 6 projection of ``softmax(logits)``: ``logits`` itself (the same
+    tensor) if :math:`\mathcal H \ge \beta` in every row, where the projection is the identity,
+    else :func:`softmax_entropy_projection` (its log-probabilities).
+
+    The form a policy needs once per environment step: on CPU without a graph to record it is
+    one fused kernel call, which allocates nothing where the bound holds. With a graph it tests
+    the bound (:func:`softmax_min_entropy`) and projects only if it binds somewhere; values and
+    first and second derivatives equal those of the projection, which selects the unprojected
+    branch where the bound holds.
+
+    Args:
+        logits: unnormalised logits ``[..., n]``.
+        min_entropy: :math:`\beta \le \log n`, one float for every row.
+
+    Raises:
+        ValueError: if ``min_entropy > log n``.
+    """
+    if isinstance(min_entropy, Tensor):
+        raise TypeError("min_entropy must be a float here; use softmax_entropy_projection")
+    beta = float(min_entropy)
+    _check_min_entropy(beta, logits.shape[-1])
+    if logits.dim() == 2 and not (logits.requires_grad and torch.is_grad_enabled()):
+        kernels = kernels_for(logits)
+        if kernels is not None:
+            return kernels.softmax_projected_logits(
+                logits.contiguous(), beta, mixture_alpha_cap(logits.dtype)
+            )
+    if softmax_min_entropy(logits) >= beta:
+        return logits
+    return softmax_entropy_projection(logits, beta)
 
 
 def _check_min_entropy(min_entropy: float | Tensor, n: int) -> None:

@@ -31,8 +31,15 @@ def test_a_failed_build_warns_and_falls_back():
 def test_kernels_are_skipped_for_other_devices_dtypes_and_when_disabled(monkeypatch):
     assert _kernels.kernels_for(torch.zeros(1, dtype=torch.float16)) is None
     assert _kernels.kernels_for(torch.zeros(1, device="meta")) is None
+    monkeypatch.setattr(_kernels, "_ENABLED", None)  # read the variable again
     monkeypatch.setenv("PROJECTION_LAYERS_KERNELS", "0")
     assert _kernels.kernels_for(torch.zeros(1)) is None
+    monkeypatch.setenv("PROJECTION_LAYERS_KERNELS", "1")
+    assert _kernels.kernels_for(torch.zeros(1)) is None  # read once: still off
+    _kernels.set_enabled(True)
+    assert _kernels.kernels_for(torch.zeros(1)) is not None
+    _kernels.set_enabled(None)
+    assert _kernels.kernels_for(torch.zeros(1)) is not None  # re-read: "1"
 
 
 def _value_and_grad(fn, x, g):
@@ -45,7 +52,7 @@ def _value_and_grad(fn, x, g):
 def _both_paths(fn, x, g, monkeypatch):
     kernel = _value_and_grad(fn, x, g)
     with monkeypatch.context() as m:
-        m.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        m.setattr(_kernels, "_ENABLED", False)
         eager = _value_and_grad(fn, x, g)
     return kernel, eager
 
@@ -92,7 +99,7 @@ def test_exact_softmax_layer_uses_the_kernel_and_matches_eager(n, dtype, monkeyp
 
     kernel = run()
     with monkeypatch.context() as m:
-        m.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        m.setattr(_kernels, "_ENABLED", False)
         eager = run()
     for k, e in zip(kernel, eager, strict=True):
         assert torch.isfinite(k).all()
@@ -163,7 +170,7 @@ def test_kl_diag_kernel_matches_eager(d, dtype, rule, exact, monkeypatch):
 
     (out_k, grad_k) = run()
     with monkeypatch.context() as mp:
-        mp.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        mp.setattr(_kernels, "_ENABLED", False)
         (out_e, grad_e) = run()
     for k, e in zip([*out_k, *grad_k], [*out_e, *grad_e], strict=True):
         assert torch.isfinite(k).all()
@@ -279,7 +286,7 @@ def test_exact_kl_diag_kernel_path_matches_eager_on_extreme_inputs(d, dtype, rul
 
     out_k, grad_k = run()
     with monkeypatch.context() as mp:
-        mp.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        mp.setattr(_kernels, "_ENABLED", False)
         out_e, grad_e = run()
     for k, e in zip([*out_k, *grad_k], [*out_e, *grad_e], strict=True):
         assert torch.isfinite(k).all()
@@ -309,7 +316,7 @@ def test_exact_kl_diag_kernel_path_gradients(d, monkeypatch):
 
     kernel = hvp()
     with monkeypatch.context() as mp:
-        mp.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        mp.setattr(_kernels, "_ENABLED", False)
         eager = hvp()
     for k, e in zip(kernel, eager, strict=True):
         torch.testing.assert_close(k, e, rtol=1e-9, atol=1e-9)
@@ -324,7 +331,7 @@ def test_softmax_min_entropy_matches_eager(n, dtype, monkeypatch):
         expected = float(PF.softmax_entropy(z.double()).min())
         got = PF.softmax_min_entropy(z)
         with monkeypatch.context() as m:
-            m.setenv("PROJECTION_LAYERS_KERNELS", "0")
+            m.setattr(_kernels, "_ENABLED", False)
             eager = PF.softmax_min_entropy(z)
         tol = 1e-12 if dtype == torch.float64 else 1e-5
         assert (
@@ -347,3 +354,38 @@ def test_no_grad_calls_give_the_same_values():
     for a, b in zip(free, tracked, strict=True):
         assert b.requires_grad and not a.requires_grad
         assert torch.equal(a, b.detach())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("kernels_on", [True, False])
+def test_softmax_projected_logits_passes_feasible_rows_and_projects_the_rest(
+    dtype, kernels_on, monkeypatch
+):
+    monkeypatch.setattr(_kernels, "_ENABLED", kernels_on)
+    gen = torch.Generator().manual_seed(5)
+    z = (torch.randn(ROWS, 6, generator=gen, dtype=torch.float64) * 3).to(dtype)
+    low, high = PF.softmax_min_entropy(z), float(PF.softmax_entropy(z).max())
+    with torch.no_grad():
+        assert PF.softmax_projected_logits(z, low - 1e-3) is z  # the bound holds in every row
+        got = PF.softmax_projected_logits(z, 0.5 * (low + high))
+    want = PF.softmax_entropy_projection(z, 0.5 * (low + high))
+    assert torch.equal(got, want)
+    # with a graph: the same values and gradients as the layer
+    g = torch.randn(z.shape, generator=gen, dtype=dtype)
+    for beta in (low - 1e-3, 0.5 * (low + high)):
+        x1, x2 = z.clone().requires_grad_(), z.clone().requires_grad_()
+        y1, y2 = PF.softmax_projected_logits(x1, beta), PF.softmax_entropy_projection(x2, beta)
+        (g1,) = torch.autograd.grad(torch.log_softmax(y1, -1), x1, g)
+        (g2,) = torch.autograd.grad(y2, x2, g)
+        torch.testing.assert_close(torch.log_softmax(y1, -1), y2)
+        torch.testing.assert_close(g1, g2)
+
+
+def test_softmax_projected_logits_checks_its_bound():
+    with pytest.raises(ValueError, match=r"min_entropy must be <= log\(n\)"):
+        PF.softmax_projected_logits(torch.zeros(1, 3), 1.2)
+    with pytest.raises(TypeError, match="min_entropy must be a float"):
+        PF.softmax_projected_logits(torch.zeros(1, 3), torch.tensor([0.5]))
+    nan = torch.tensor([[0.0, float("nan")], [0.0, 0.0]])
+    with torch.no_grad():  # a NaN row is not "feasible": the projection runs and shows the NaN
+        assert torch.isnan(PF.softmax_projected_logits(nan, 0.1)).any()

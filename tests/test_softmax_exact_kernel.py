@@ -62,7 +62,7 @@ def _kernel_out(module, z, beta):
 
 def _reference(z, beta, monkeypatch):
     with monkeypatch.context() as m:
-        m.setenv("PROJECTION_LAYERS_KERNELS", "0")
+        m.setattr(_kernels, "_ENABLED", False)
         return PF.softmax_entropy_projection(z, beta, exact=True)
 
 

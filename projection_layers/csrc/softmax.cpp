@@ -132,12 +132,16 @@ namespace projection_layers {
 // min over rows of H(softmax(z)) (no gradient): the policies' test of whether the bound binds
 double softmax_min_entropy(const at::Tensor& logits) {
   const int64_t rows = logits.size(0), n = logits.size(1);
-  auto entropy = at::empty({rows}, logits.options());
+  if (rows == 0) return std::numeric_limits<double>::infinity();
+  double result = 0;
+  // called once per environment step in rollouts: no tensor is allocated (a plain buffer, and a
+  // double back) so that the call is one C++ function and no dispatcher round trip
   AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "softmax_min_entropy", [&] {
     using T = scalar_t;
     using V = Vectorized<T>;
     const T* Z = logits.data_ptr<T>();
-    T* H = entropy.data_ptr<T>();
+    std::vector<T> entropy(static_cast<size_t>(rows));
+    T* H = entropy.data();
     const T neg_inf = -std::numeric_limits<T>::infinity();
     for_each_row_block<T>(rows, n, 2, [&](auto& L, T* scratch) {
       T *z = L.buf(scratch, 0), *e = L.buf(scratch, 1);
@@ -159,12 +163,16 @@ double softmax_min_entropy(const at::Tensor& logits) {
         neg_h.add(L.keep(j, L.col(e, j) * inv_se * ((L.col(z, j) - mx) - log_se), T(0)));
       L.put_row(V(T(0)) - L.sum(neg_h.sum - neg_h.carry), H);
     });
-    const T* h = H;
-    T lowest = h[0];
-    for (int64_t r = 1; r < rows; ++r) lowest = h[r] < lowest ? h[r] : lowest;
-    H[0] = lowest;
+    T lowest = H[0];  // NaN-propagating, as torch's min
+    for (int64_t r = 1; r < rows; ++r) lowest = (H[r] < lowest || H[r] != H[r]) ? H[r] : lowest;
+    result = static_cast<double>(lowest);
   });
-  return rows > 0 ? entropy[0].item<double>() : std::numeric_limits<double>::infinity();
+  return result;
+}
+
+at::Tensor softmax_projected_logits(const at::Tensor& logits, double beta, double alpha_cap) {
+  if (softmax_min_entropy(logits) >= beta) return logits;
+  return softmax_projection_forward(logits, at::empty({0}, logits.options()), beta, alpha_cap)[0];
 }
 
 }  // namespace projection_layers
