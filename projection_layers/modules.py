@@ -28,8 +28,25 @@ class _BoundMixin(nn.Module):
     @property
     def min_entropy(self) -> float | Tensor:
         """The bound in force: a float for a scalar bound, else the tensor."""
-        b = self._min_entropy
-        return float(b) if b.dim() == 0 else b
+        # a policy reads this at every environment step: the float is cached until the buffer
+        # is replaced (.to(), assignment) or changed in place (copy_, load_state_dict: both bump
+        # _version), and the buffer is looked up without nn.Module.__getattr__
+        b = self._buffers["_min_entropy"]
+        cached = self.__dict__.get("_float_bound")
+        if cached is not None and cached[0] is b and cached[1] == b._version:
+            return cached[2]
+        if b.dim() != 0:
+            return b
+        value = float(b)
+        if not torch.compiler.is_compiling():
+            self.__dict__["_float_bound"] = (b, b._version, value)
+        return value
+
+    def __getstate__(self) -> dict:
+        # a copy's buffer is a new tensor whose version counter starts again: drop the cache
+        state = self.__dict__.copy()
+        state.pop("_float_bound", None)
+        return state
 
     @min_entropy.setter
     def min_entropy(self, value: float | Tensor) -> None:
@@ -47,7 +64,10 @@ class _BoundMixin(nn.Module):
     def _bound(self, override: float | Tensor | None, like: Tensor) -> Tensor | float:
         if override is not None:
             return override
-        return self._min_entropy.to(like.dtype)
+        if torch.compiler.is_compiling():  # keep the bound a graph input, not a constant
+            return self._min_entropy.to(like.dtype)
+        bound = self.min_entropy
+        return bound.to(like.dtype) if isinstance(bound, Tensor) else bound
 
 
 class GaussianEntropyProjection(_BoundMixin):

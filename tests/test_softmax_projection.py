@@ -113,3 +113,22 @@ def test_bad_arguments():
         SoftmaxEntropyProjection(2.0)(torch.zeros(3))
     with pytest.raises(ValueError, match=r"logits"):
         PF.softmax_entropy_projection(torch.tensor(1.0), 0.0)
+
+
+def test_module_bound_follows_every_change_of_its_buffer():
+    import copy
+
+    proj = SoftmaxEntropyProjection(0.8)
+    assert proj.min_entropy == pytest.approx(0.8)  # cached as a float from here on
+    proj._min_entropy.fill_(0.3)  # in place
+    assert proj.min_entropy == pytest.approx(0.3)
+    proj.load_state_dict({"_min_entropy": torch.tensor(0.1, dtype=torch.float64)})
+    assert proj.min_entropy == pytest.approx(0.1)
+    proj.min_entropy = 0.6
+    twin = copy.deepcopy(proj)
+    twin.min_entropy = 0.2
+    assert (proj.min_entropy, twin.min_entropy) == (pytest.approx(0.6), pytest.approx(0.2))
+    proj.to(torch.float64)
+    assert proj.min_entropy == pytest.approx(0.6)
+    proj.min_entropy = torch.tensor([0.1, 0.2])  # per-state bounds: the tensor
+    assert torch.equal(proj.min_entropy, torch.tensor([0.1, 0.2]).double())
