@@ -87,6 +87,11 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         parser.error("--steps and --reps must be >= 1")
 
     torch.set_num_threads(1)
+    # load the fused kernels now (a one-time ~0.1 s, or the first build), not inside the first
+    # timed learn: construction is excluded from the timings, and so is this set-up
+    from projection_layers._kernels import kernels_for
+
+    kernels_for(torch.zeros(1))
     print(
         f"machine: {platform.machine()} {platform.processor() or ''} "
         f"cpus={os.cpu_count()} load1={os.getloadavg()[0]:.2f} | python {platform.python_version()}"

@@ -40,10 +40,10 @@ from rl.policies import (
 __all__ = ["PPOInq", "TRPOInq"]
 
 
-def _as_callback_list(schedule_cb: BaseCallback, callback: Any) -> CallbackList:
-    if callback is None:
-        others: list[BaseCallback] = []
-    elif isinstance(callback, list):
+def _chain_callbacks(schedule_cb: BaseCallback, callback: Any) -> BaseCallback:
+    if callback is None:  # alone: a CallbackList costs one more call layer per environment step
+        return schedule_cb
+    if isinstance(callback, list):
         others = [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in callback]
     elif isinstance(callback, BaseCallback):
         others = [callback]
@@ -128,11 +128,11 @@ class _EntropyScheduleMixin:
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_entropy_callback"]  # type: ignore[misc]
 
-    def _schedule_callback(self, callback: Any) -> CallbackList:
+    def _schedule_callback(self, callback: Any) -> BaseCallback:
         assert self.entropy_schedule is not None
         cb = EntropyScheduleCallback(self.entropy_schedule, history=self.entropy_history)
         self._entropy_callback = cb
-        return _as_callback_list(cb, callback)
+        return _chain_callbacks(cb, callback)
 
 
 class PPOInq(_EntropyScheduleMixin, PPO):

@@ -156,9 +156,8 @@ class EntropyMetricsCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
-            episode = info.get("episode")
-            if episode is not None:
-                self._returns.append(float(episode["r"]))
+            if "episode" in info:
+                self._returns.append(float(info["episode"]["r"]))
         return True
 
     def _finish_kl(self) -> None:

@@ -44,7 +44,12 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 from torch.distributions import Normal
 
 from projection_layers import GaussianEntropyProjection, SoftmaxEntropyProjection
-from projection_layers.functional import LOG_2PI_E, softmax_entropy, softmax_min_entropy
+from projection_layers.functional import (
+    LOG_2PI_E,
+    softmax_entropy,
+    softmax_min_entropy,
+    softmax_projected_logits,
+)
 
 __all__ = [
     "ProjectedActorCriticPolicy",
@@ -263,20 +268,49 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
             ``Normal`` (projected std).
         """
         out = self.action_net(latent_pi)
-        beta = float(self.action_projection.min_entropy)
+        # (the dict lookups skip nn.Module.__getattr__: this runs once per environment step)
+        projection = self._modules["action_projection"]
+        beta = projection.min_entropy
         if isinstance(self.action_dist, CategoricalDistribution):
             logits = out
             if beta > 0.0:  # every soft-max distribution has entropy >= 0
-                if softmax_min_entropy(out) < beta:
-                    logits = self.action_projection(out, min_entropy=beta)
+                if not self.exact:
+                    logits = softmax_projected_logits(out, beta)
+                elif softmax_min_entropy(out) < beta:
+                    logits = projection(out, min_entropy=beta)
             return self.action_dist.proba_distribution(action_logits=logits)
-        log_std = self.log_std
+        log_std = self._parameters["log_std"]
+        if log_std.requires_grad and th.is_grad_enabled():
+            std = self._projected_std(log_std, beta)
+        else:
+            # rollouts: the std is one for all states and only changes with an update (which
+            # bumps log_std's _version) or the bound, so it is computed once per rollout
+            cached = self.__dict__.get("_rollout_std")
+            if not (
+                cached is not None
+                and cached[0] is log_std
+                and cached[1] == log_std._version
+                and cached[2] == beta
+            ):
+                with th.no_grad():
+                    std = self._projected_std(log_std, beta)
+                cached = self.__dict__["_rollout_std"] = (log_std, log_std._version, beta, std)
+            std = cached[3]
+        return self.action_dist.proba_distribution(out, std)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a copy's log_std is a new tensor whose version counter starts again: drop the cache
+        state = self.__dict__.copy()
+        state.pop("_rollout_std", None)
+        return state
+
+    def _projected_std(self, log_std: th.Tensor, beta: float) -> th.Tensor:
+        """Prop. 2 for the state-independent ``log_std``; where the bound holds the layer is the
+        identity, so ``exp(log_std)`` is used (same values and derivatives)."""
         raw_entropy = 0.5 * log_std.shape[-1] * LOG_2PI_E + float(log_std.detach().sum())
         if raw_entropy >= beta:
-            std = log_std.exp()
-        else:
-            std = self.action_projection(log_std, min_entropy=beta)
-        return self.action_dist.proba_distribution(out, std)
+            return log_std.exp()
+        return self._modules["action_projection"](log_std, min_entropy=beta)
 
     def entropy_stats(self, obs: PyTorchObs) -> dict[str, th.Tensor]:
         """Per-state entropies before and after the projection (no gradient).

@@ -239,3 +239,39 @@ def test_exact_option_lands_on_the_bound_where_active(beta):
     assert (ent_closed[active] > beta + 1e-4).any()  # the closed form lands inside
     torch.testing.assert_close(ent_exact[~active], ent_closed[~active])
     assert exact._get_constructor_parameters()["exact"] is True
+
+
+def test_rollout_std_follows_updates_and_bound():
+    """Without a graph the Box std is computed once and reused until log_std or the bound change."""
+    policy = make(BOX, log_std_init=-1.0)
+    raw = 0.5 * 2 * LOG_2PI_E + 2 * -1.0
+    obs = obs_batch(8)
+
+    def rollout_scale():
+        return rollout_scale_of(policy, obs)
+
+    policy.min_entropy = raw - 1.0  # inactive
+    torch.testing.assert_close(rollout_scale(), torch.full((2,), math.exp(-1.0)))
+    policy.min_entropy = raw + 1.0  # active: Prop. 2 adds 0.5 to each log-std
+    torch.testing.assert_close(rollout_scale(), torch.full((2,), math.exp(-0.5)))
+    with torch.no_grad():
+        policy.log_std.add_(torch.tensor([0.0, -1.0]))  # an optimizer step, in place
+    torch.testing.assert_close(rollout_scale(), torch.exp(torch.tensor([0.0, -1.0])))
+    policy.load_state_dict({**policy.state_dict(), "log_std": torch.zeros(2)})
+    torch.testing.assert_close(rollout_scale(), torch.ones(2))  # entropy raw + 2 >= bound
+    twin = copy.deepcopy(policy)  # the cache is not copied: the copy's versions start again
+    with torch.no_grad():
+        twin.log_std.fill_(-3.0)
+        twin.log_std.add_(1.0)
+    assert twin.log_std._version == policy.log_std._version  # a stale copied cache would hit
+    # log-stds of -2 give raw - 2 < bound raw + 1: each is raised by 3 / 2
+    torch.testing.assert_close(rollout_scale_of(twin, obs), torch.full((2,), math.exp(-0.5)))
+
+    # with a graph the std is recomputed, differentiable
+    std = policy.get_distribution(obs).distribution.scale
+    assert std.requires_grad
+
+
+def rollout_scale_of(policy, obs):
+    with torch.no_grad():
+        return policy.get_distribution(obs).distribution.scale[0].clone()
