@@ -172,19 +172,10 @@ def softmax_projection_fast(
     """
     n = logits.shape[-1]
     kernels = kernels_for(logits)
-    if (
-        kernels is not None
-        and logits.dim() == 2
-        and not isinstance(beta, Tensor)
-        and not (logits.requires_grad and torch.is_grad_enabled())
-    ):  # the rollout case (one state, a float bound, no graph): skip the reshapes below
-        return kernels.softmax_projection_forward(
-            logits.contiguous(),
-            _no_rows(logits.dtype),
-            float(beta),
-            mixture_alpha_cap(logits.dtype),
-        )[0]
-    batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
+    if logits.dim() == 2 and not _per_row(beta):  # [rows, n] already (a policy's batch)
+        batch, flat, beta_rows, beta_f = logits.shape[:-1], logits, None, float(beta)
+    else:
+        batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
     if kernels is not None and not (flat.requires_grad and torch.is_grad_enabled()):
         # no graph to record: the kernel alone (an autograd.Function costs ~8 us per call)
         rows = _no_rows(flat.dtype) if beta_rows is None else beta_rows
@@ -198,7 +189,7 @@ def softmax_projection_fast(
             beta_rows if beta_rows is not None else torch.as_tensor(beta_f, dtype=flat.dtype)
         )
         out = _SoftmaxProjection.apply(flat, flat_beta.to(flat.device), reference)
-    return out.reshape(*batch, n)
+    return out if flat is logits else out.reshape(*batch, n)
 
 
 class _EntropyProjectionDiag(torch.autograd.Function):
