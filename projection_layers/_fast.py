@@ -331,10 +331,13 @@ def kl_diag_projection_fast(
     if any(isinstance(t, Tensor) and t.requires_grad for t in constants):
         return None
     d = q_mean.shape[-1]
-    batch = torch.broadcast_shapes(
-        mean.shape[:-1], lam.shape[:-1], q_mean.shape[:-1], q_std.shape[:-1]
-    )
-    flat = [t.expand(*batch, d).reshape(-1, d).contiguous() for t in (mean, lam, q_mean, q_std)]
+    tensors = (mean, lam, q_mean, q_std)
+    already_flat = mean.dim() == 2 and mean.shape == lam.shape == q_mean.shape == q_std.shape
+    if already_flat:  # [rows, d] (torch.broadcast_shapes is Python code: ~15 us per call)
+        batch, flat = mean.shape[:-1], [t.contiguous() for t in tensors]
+    else:
+        batch = torch.broadcast_shapes(*(t.shape[:-1] for t in tensors))
+        flat = [t.expand(*batch, d).reshape(-1, d).contiguous() for t in tensors]
     eps_rows, eps_f = _row_bound(eps, batch, mean)
     beta_rows, beta_f = _row_bound(beta, batch, mean)
 
@@ -352,6 +355,8 @@ def kl_diag_projection_fast(
             sub_beta = beta_f if beta_rows is None else beta_rows[index]
             std_rows = refine(*(t[index] for t in flat), sub_eps, sub_beta, eta[index], kernels)
             new_std = new_std.index_put((index,), std_rows)
+    if already_flat:
+        return new_mean, new_std
     return new_mean.reshape(*batch, d), new_std.reshape(*batch, d)
 
 
