@@ -258,7 +258,8 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
         Where the bound already holds in every state of the batch both projections are the
         identity (Prop. 2: :math:`h \ge 0`; Sec. 6: :math:`\mathcal H(r) \ge \beta`), so the
         layer is skipped; the shortcut gives the same values and (first and second) derivatives,
-        since the layers select the unprojected branch there (checked in ``tests``).
+        since the layers select the unprojected branch there (checked in ``tests``). Without a
+        graph (rollouts) the ``Box`` std is reused until ``log_std`` or the bound changes.
 
         Args:
             latent_pi: latent code of the actor ``[batch, latent_dim]``.
@@ -284,18 +285,15 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
             std = self._projected_std(log_std, beta)
         else:
             # rollouts: the std is one for all states and only changes with an update (which
-            # bumps log_std's _version) or the bound, so it is computed once per rollout
+            # bumps log_std's _version), a move (.to() swaps its data) or the bound, so it is
+            # computed once per rollout
+            key = (log_std._version, log_std.data_ptr(), beta)
             cached = self.__dict__.get("_rollout_std")
-            if not (
-                cached is not None
-                and cached[0] is log_std
-                and cached[1] == log_std._version
-                and cached[2] == beta
-            ):
+            if cached is None or cached[0] is not log_std or cached[1] != key:
                 with th.no_grad():
                     std = self._projected_std(log_std, beta)
-                cached = self.__dict__["_rollout_std"] = (log_std, log_std._version, beta, std)
-            std = cached[3]
+                cached = self.__dict__["_rollout_std"] = (log_std, key, std)
+            std = cached[2]
         return self.action_dist.proba_distribution(out, std)
 
     def __getstate__(self) -> dict[str, Any]:

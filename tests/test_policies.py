@@ -270,6 +270,9 @@ def test_rollout_std_follows_updates_and_bound():
     # with a graph the std is recomputed, differentiable
     std = policy.get_distribution(obs).distribution.scale
     assert std.requires_grad
+    # .to(device) swaps log_std's data (a new data_ptr) without bumping its version
+    policy.log_std.data = torch.full((2,), -3.0)  # raised by (raw + 1 - (raw - 4)) / 2 each
+    torch.testing.assert_close(rollout_scale_of(policy, obs), torch.full((2,), math.exp(-0.5)))
 
 
 def rollout_scale_of(policy, obs):
