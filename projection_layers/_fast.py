@@ -59,8 +59,8 @@ def _rows_and_bound(
     if _per_row(bound):
         batch = torch.broadcast_shapes(x.shape[:-1], bound.shape)
         flat = x.expand(*batch, k).reshape(-1, k)
-    else:
-        batch, flat = x.shape[:-1], x.reshape(-1, k)
+    else:  # [rows, k] already (a policy's batch) comes back as it is
+        batch, flat = x.shape[:-1], x if x.dim() == 2 else x.reshape(-1, k)
     return (batch, flat, *_row_bound(bound, batch, x))
 
 
@@ -172,10 +172,7 @@ def softmax_projection_fast(
     """
     n = logits.shape[-1]
     kernels = kernels_for(logits)
-    if logits.dim() == 2 and not _per_row(beta):  # [rows, n] already (a policy's batch)
-        batch, flat, beta_rows, beta_f = logits.shape[:-1], logits, None, float(beta)
-    else:
-        batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
+    batch, flat, beta_rows, beta_f = _rows_and_bound(logits, beta)
     if kernels is not None and not (flat.requires_grad and torch.is_grad_enabled()):
         # no graph to record: the kernel alone (an autograd.Function costs ~8 us per call)
         rows = _no_rows(flat.dtype) if beta_rows is None else beta_rows

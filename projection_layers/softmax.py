@@ -70,13 +70,13 @@ def softmax_projected_logits(logits: Tensor, min_entropy: float) -> Tensor:
     if isinstance(min_entropy, Tensor):
         raise TypeError("min_entropy must be a float here; use softmax_entropy_projection")
     beta = float(min_entropy)
-    n = logits.shape[-1]
-    if not beta <= math.log(n) + 1e-12:
-        _check_min_entropy(beta, n)  # raises
+    _check_min_entropy(beta, logits.shape[-1])
     if logits.dim() == 2 and not (logits.requires_grad and torch.is_grad_enabled()):
         kernels = kernels_for(logits)
-        if kernels is not None:  # (contiguity and mixture_alpha_cap are done in C++)
-            return kernels.softmax_projected_logits(logits, beta)
+        if kernels is not None:
+            return kernels.softmax_projected_logits(
+                logits.contiguous(), beta, mixture_alpha_cap(logits.dtype)
+            )
     if softmax_min_entropy(logits) >= beta:
         return logits
     return softmax_entropy_projection(logits, beta)

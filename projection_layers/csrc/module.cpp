@@ -25,7 +25,7 @@ std::vector<at::Tensor> softmax_exact_backward(const at::Tensor&, const at::Tens
 std::vector<at::Tensor> kl_diag_exact_root(const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                            const at::Tensor&, int64_t, bool);
 double softmax_min_entropy(const at::Tensor&);
-at::Tensor softmax_projected_logits(const at::Tensor&, double);
+at::Tensor softmax_projected_logits(const at::Tensor&, double, double);
 }  // namespace projection_layers
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -39,7 +39,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("softmax_projection_backward", &softmax_projection_backward, "gradient w.r.t. logits");
   m.def("softmax_min_entropy", &softmax_min_entropy, "min over rows of H(softmax(logits))");
   m.def("softmax_projected_logits", &softmax_projected_logits,
-        "(logits, beta) -> logits itself if H >= beta in every row, else Sec. 6's out");
+        "(logits, beta, alpha cap) -> logits itself if H >= beta in every row, else Sec. 6's out");
   m.def("softmax_exact_forward", &softmax_exact_forward,
         "exact Sec. 6: (logits, beta rows or empty, beta, newton steps) -> (out, log_r, v, slope)");
   m.def("softmax_exact_backward", &softmax_exact_backward,

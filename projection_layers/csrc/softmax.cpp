@@ -170,14 +170,9 @@ double softmax_min_entropy(const at::Tensor& logits) {
   return result;
 }
 
-at::Tensor softmax_projected_logits(const at::Tensor& logits_in, double beta) {
-  const at::Tensor logits = logits_in.contiguous();
-  if (softmax_min_entropy(logits) >= beta) return logits_in;
-  // the cap of projection_layers._fast.mixture_alpha_cap: 1 - 64 ulp
-  const double eps = logits.scalar_type() == at::kFloat ? std::numeric_limits<float>::epsilon()
-                                                        : std::numeric_limits<double>::epsilon();
-  return softmax_projection_forward(logits, at::empty({0}, logits.options()), beta,
-                                    1.0 - 64 * eps)[0];
+at::Tensor softmax_projected_logits(const at::Tensor& logits, double beta, double alpha_cap) {
+  if (softmax_min_entropy(logits) >= beta) return logits;
+  return softmax_projection_forward(logits, at::empty({0}, logits.options()), beta, alpha_cap)[0];
 }
 
 }  // namespace projection_layers
