@@ -21,7 +21,7 @@ from types import ModuleType
 
 import torch
 
-SOURCES = (  # and the header layout.h
+SOURCES = (  # and the headers layout.h, vmath.h
     "module.cpp",
     "entropy_diag.cpp",
     "softmax.cpp",

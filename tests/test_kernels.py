@@ -389,3 +389,27 @@ def test_softmax_projected_logits_checks_its_bound():
     nan = torch.tensor([[0.0, float("nan")], [0.0, 0.0]])
     with torch.no_grad():  # a NaN row is not "feasible": the projection runs and shows the NaN
         assert torch.isnan(PF.softmax_projected_logits(nan, 0.1)).any()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_kernels_expm1_is_within_2_ulp(dtype):
+    # exp_expm1 (csrc/vmath.h) replaces Sleef's expm1 in the KL kernels: its polynomial below
+    # ln(2)/2, exp - 1 above; checked on both sides of the switch, tiny arguments and extremes
+    gen = torch.Generator().manual_seed(0)
+    t = torch.cat(
+        [
+            torch.linspace(-1, 1, 200_001, dtype=torch.float64),
+            torch.randn(100_000, generator=gen, dtype=torch.float64) * 30,
+            torch.logspace(-30, 0, 1000, dtype=torch.float64),
+            -torch.logspace(-30, 0, 1000, dtype=torch.float64),
+        ]
+    ).to(dtype)
+    _, x = _kernels._load().exp_expm1(t)
+    ref = torch.expm1(t.double())  # for float64 torch's own (within 1 ulp)
+    finite = torch.isfinite(ref.to(dtype)) & (ref != 0)
+    ulps = (x.double() - ref).abs() / (ref.abs() * torch.finfo(dtype).eps)
+    assert float(ulps[finite].max()) <= 2.0  # printed 1.87 (float32), 1.98 (float64)
+    special = torch.tensor([0.0, math.inf, -math.inf, math.nan, -200.0, 40.0], dtype=dtype)
+    torch.testing.assert_close(
+        _kernels._load().exp_expm1(special)[1], torch.expm1(special), equal_nan=True
+    )

@@ -9,6 +9,7 @@
 #include <limits>
 
 #include "layout.h"
+#include "vmath.h"
 
 namespace projection_layers {
 
@@ -47,10 +48,10 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
     const V zero(0), one(1), half(0.5), two(2), inv_d(T(1) / T(d));
     const V tiny(std::numeric_limits<T>::min()), eps_all(static_cast<T>(eps_scalar));
     const V beta_all(static_cast<T>(beta_scalar));
-    for_each_row_block<T>(rows, d, 7, [&](auto& L, T* scratch) {
+    for_each_row_block<T>(rows, d, 8, [&](auto& L, T* scratch) {
       T *mu = L.buf(scratch, 0), *lm = L.buf(scratch, 1), *qm = L.buf(scratch, 2);
       T *qs = L.buf(scratch, 3), *lq = L.buf(scratch, 4), *dl = L.buf(scratch, 5);
-      T* rho = L.buf(scratch, 6);
+      T *rho = L.buf(scratch, 6), *ex = L.buf(scratch, 7);
       L.load(MU, mu);
       L.load(LAM, lm);
       L.load(QM, qm);
@@ -82,7 +83,10 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       for (int64_t j = 0; j < L.cols(); ++j) {
         const V rj = L.col(rho, j) + s;
         L.set_col(rho, j, rj);
-        sum_x = sum_x + L.keep(j, (two * rj).expm1(), T(0));
+        V ej, xj;
+        exp_expm1(two * rj, ej, xj);
+        L.set_col(ex, j, ej);
+        sum_x = sum_x + L.keep(j, xj, T(0));
         hi = at::vec::maximum(hi, L.keep(j, rj, T(0)));
         lo = at::vec::minimum(lo, L.keep(j, rj, T(0)));
       }
@@ -113,7 +117,7 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       } else if (direct) {
         const V keep = one - eta;
         for (int64_t j = 0; j < L.cols(); ++j) {
-          const V mix = at::vec::fmadd(eta, (two * L.col(rho, j)).exp(), keep);
+          const V mix = at::vec::fmadd(eta, L.col(ex, j), keep);
           V out = L.col(qs, j) * mix.sqrt();
           if (any_off) out = select(on, out, (L.col(lm, j) + s).exp());
           L.set_col(lq, j, out);  // lq now holds the new std
@@ -191,8 +195,10 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
         const V dj = L.col(mu, j) - L.col(qm, j);
         const V qsj = L.col(qs, j);
         const V rj = L.col(lm, j) - L.col(lq, j) + s;
-        const V x = select(on, (two * rj).expm1(), zero);
-        const V big_e = one + x;
+        V big_e, x;
+        exp_expm1(two * rj, big_e, x);
+        big_e = select(on, big_e, one);
+        x = select(on, x, zero);
         const V nsj = L.col(ns, j);
         const V y = L.col(gs, j) * nsj;
         const V u = qsj / nsj;
@@ -238,6 +244,25 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
     });
   });
   return {grad_mean, grad_lam};
+}
+
+// (exp(t), expm1(t)) of a contiguous tensor by exp_expm1 (for the tests of its accuracy)
+std::vector<at::Tensor> exp_expm1_tensor(const at::Tensor& t) {
+  auto e = at::empty_like(t), x = at::empty_like(t);
+  AT_DISPATCH_FLOATING_TYPES(t.scalar_type(), "exp_expm1", [&] {
+    using V = Vectorized<scalar_t>;
+    const int64_t n = t.numel(), w = V::size();
+    const scalar_t* src = t.data_ptr<scalar_t>();
+    scalar_t *pe = e.data_ptr<scalar_t>(), *px = x.data_ptr<scalar_t>();
+    for (int64_t i = 0; i < n; i += w) {
+      const int k = static_cast<int>(std::min<int64_t>(w, n - i));
+      V ev, xv;
+      exp_expm1(V::loadu(src + i, k), ev, xv);
+      ev.store(pe + i, k);
+      xv.store(px + i, k);
+    }
+  });
+  return {e, x};
 }
 
 }  // namespace projection_layers
