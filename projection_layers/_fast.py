@@ -256,12 +256,11 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
     ):
         e_rows = _no_rows(mean.dtype) if eps_rows is None else eps_rows
         b_rows = _no_rows(mean.dtype) if beta_rows is None else beta_rows
-        q_log_std = q_std.log()
-        new_mean, new_std, saved = kernels.kl_diag_forward(
-            mean, lam, q_mean, q_std, q_log_std, e_rows, eps, b_rows, beta, entropy
+        new_mean, new_std, big_e, saved = kernels.kl_diag_forward(
+            mean, lam, q_mean, q_std, q_std.log(), e_rows, eps, b_rows, beta, entropy
         )
         ctx.kernels, ctx.reference, ctx.entropy = kernels, reference, entropy
-        ctx.save_for_backward(mean, lam, q_mean, q_std, q_log_std, new_std, saved)
+        ctx.save_for_backward(mean, lam, q_mean, q_std, new_std, big_e, saved)
         # rows where the KL bound is active and the mean kept: the closed form lands inside there
         inside = (saved[0] > 0) & (saved[8] == 0)
         eta = saved[2].clone()  # the closed-form eta2 (0 where inactive)
@@ -270,7 +269,7 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None, _g_inside: None, _g_eta: None):
-        mean, lam, q_mean, q_std, q_log_std, new_std, saved = ctx.saved_tensors
+        mean, lam, q_mean, q_std, new_std, big_e, saved = ctx.saved_tensors
         g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
         g_std = torch.zeros_like(new_std) if g_std is None else g_std
         if torch.is_grad_enabled():  # create_graph: differentiate the reference graph
@@ -289,11 +288,10 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
                 g_mean.contiguous(),
                 g_std.contiguous(),
                 mean,
-                lam,
                 q_mean,
                 q_std,
-                q_log_std,
                 new_std,
+                big_e,
                 saved,
                 ctx.entropy,
             )

@@ -25,16 +25,18 @@ constexpr T kSafeHalfExp = sizeof(T) == 4 ? T(40) : T(350);
 }  // namespace
 
 // mean, lam, q_mean, q_std, q_log_std (log q_std, from torch's faster vectorised log): [rows, d];
-// eps_rows/beta_rows: [rows] or empty (then the scalars). Returns (new_mean, new_std,
-// saved [9, rows]).
+// eps_rows/beta_rows: [rows] or empty (then the scalars).
+// Returns (new_mean, new_std, E = exp(2 rho) [rows, d] (F3's, for the backward), saved [9, rows]).
 std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor& lam,
                                         const at::Tensor& q_mean, const at::Tensor& q_std,
-                                        const at::Tensor& q_log_std, const at::Tensor& eps_rows, double eps_scalar,
+                                        const at::Tensor& q_log_std, const at::Tensor& eps_rows,
+                                        double eps_scalar,
                                         const at::Tensor& beta_rows, double beta_scalar,
                                         bool entropy) {
   const int64_t rows = mean.size(0), d = mean.size(1);
   auto new_mean = at::empty_like(mean);
   auto new_std = at::empty_like(mean);
+  auto big_e = at::empty_like(mean);
   auto saved = at::empty({kSaved, rows}, mean.options());
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "kl_diag_forward", [&] {
     using T = scalar_t;
@@ -45,6 +47,7 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
     const T* EPS = eps_per_row ? eps_rows.data_ptr<T>() : nullptr;
     const T* BETA = beta_per_row ? beta_rows.data_ptr<T>() : nullptr;
     T *NM = new_mean.data_ptr<T>(), *NS = new_std.data_ptr<T>(), *SV = saved.data_ptr<T>();
+    T* EX = big_e.data_ptr<T>();
     const V zero(0), one(1), half(0.5), two(2), inv_d(T(1) / T(d));
     const V tiny(std::numeric_limits<T>::min()), eps_all(static_cast<T>(eps_scalar));
     const V beta_all(static_cast<T>(beta_scalar));
@@ -145,6 +148,7 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
         L.set_col(qm, j, select(move, L.col(qm, j) + eta1 * L.col(dl, j), L.col(mu, j)));
       L.store(qm, NM);
       L.store(lq, NS);
+      L.store(ex, EX);
       const V c_den = select(eta_ok, one / den_s, zero);
       const V c_num = select(eta_ok & e_pos, one / select(eta_ok, num, one), zero);
       const V c_mu = select(ratio_ok, one / (two * eta1 * select(ratio_ok, m, one)), zero);
@@ -153,15 +157,15 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       for (int k = 0; k < kSaved; ++k) L.put_row(saved_rows[k], SV + k * rows);
     });
   });
-  return {new_mean, new_std, saved};
+  return {new_mean, new_std, big_e, saved};
 }
 
-// Returns (grad_mean, grad_lam).
+// E: the forward's. Returns (grad_mean, grad_lam).
 std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Tensor& g_std,
-                                         const at::Tensor& mean, const at::Tensor& lam,
-                                         const at::Tensor& q_mean, const at::Tensor& q_std,
-                                         const at::Tensor& q_log_std, const at::Tensor& new_std,
-                                         const at::Tensor& saved, bool entropy) {
+                                         const at::Tensor& mean, const at::Tensor& q_mean,
+                                         const at::Tensor& q_std, const at::Tensor& new_std,
+                                         const at::Tensor& big_e, const at::Tensor& saved,
+                                         bool entropy) {
   const int64_t rows = mean.size(0), d = mean.size(1);
   auto grad_mean = at::empty_like(mean);
   auto grad_lam = at::empty_like(mean);
@@ -169,36 +173,33 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
     using T = scalar_t;
     using V = Vectorized<T>;
     const T *GM = g_mean.data_ptr<T>(), *GS = g_std.data_ptr<T>(), *MU = mean.data_ptr<T>();
-    const T *LAM = lam.data_ptr<T>(), *QM = q_mean.data_ptr<T>(), *QS = q_std.data_ptr<T>();
-    const T *NS = new_std.data_ptr<T>(), *SV = saved.data_ptr<T>(), *LQ = q_log_std.data_ptr<T>();
+    const T *QM = q_mean.data_ptr<T>(), *QS = q_std.data_ptr<T>(), *NS = new_std.data_ptr<T>();
+    const T *EX = big_e.data_ptr<T>(), *SV = saved.data_ptr<T>();
     T *OM = grad_mean.data_ptr<T>(), *OL = grad_lam.data_ptr<T>();
     const V zero(0), one(1), half(0.5), two(2), dd(static_cast<T>(d)), inv_d(T(1) / T(d));
-    for_each_row_block<T>(rows, d, 8, [&](auto& L, T* scratch) {
+    for_each_row_block<T>(rows, d, 7, [&](auto& L, T* scratch) {
       T *gm = L.buf(scratch, 0), *gs = L.buf(scratch, 1), *mu = L.buf(scratch, 2);
-      T *lm = L.buf(scratch, 3), *qm = L.buf(scratch, 4), *qs = L.buf(scratch, 5);
-      T *ns = L.buf(scratch, 6), *lq = L.buf(scratch, 7);
+      T *ex = L.buf(scratch, 3), *qm = L.buf(scratch, 4), *qs = L.buf(scratch, 5);
+      T* ns = L.buf(scratch, 6);
       L.load(GM, gm);
       L.load(GS, gs);
       L.load(MU, mu);
-      L.load(LAM, lm);
+      L.load(EX, ex, T(1));
       L.load(QM, qm);
       L.load(QS, qs, T(1));
       L.load(NS, ns, T(1));
-      L.load(LQ, lq);
       const V on = L.row(SV) > zero, s = L.row(SV + rows), eta = L.row(SV + 2 * rows);
       const V r = L.row(SV + 3 * rows), c_den = L.row(SV + 4 * rows);
       const V c_num = L.row(SV + 5 * rows), c_mu = L.row(SV + 6 * rows);
       const V eta1 = L.row(SV + 7 * rows);
-      // B1, B2
+      // B1, B2 (x = E - 1: its rounding error, an ulp of max(E, 1), is one of q's size only
+      // where E ~ 1, and there v ~ 1)
       V r_mu = zero, r_q = zero, r_p = zero, sum_q = zero, sum_p = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
         const V dj = L.col(mu, j) - L.col(qm, j);
         const V qsj = L.col(qs, j);
-        const V rj = L.col(lm, j) - L.col(lq, j) + s;
-        V big_e, x;
-        exp_expm1(two * rj, big_e, x);
-        big_e = select(on, big_e, one);
-        x = select(on, x, zero);
+        const V big_e = select(on, L.col(ex, j), one);
+        const V x = big_e - one;
         const V nsj = L.col(ns, j);
         const V y = L.col(gs, j) * nsj;
         const V u = qsj / nsj;
@@ -211,7 +212,7 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
         sum_q = sum_q + L.keep(j, q, T(0));
         sum_p = sum_p + L.keep(j, p, T(0));
         L.set_col(mu, j, dj);     // mu now holds delta
-        L.set_col(lm, j, big_e);  // lam now holds E
+        L.set_col(ex, j, big_e);  // E, 1 on inactive rows
         L.set_col(gs, j, y);      // g_std now holds y
         L.set_col(ns, j, p);      // new_std now holds p
       }
@@ -234,13 +235,13 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
       }
       // B4
       for (int64_t j = 0; j < L.cols(); ++j) {
-        const V rho_bar = L.col(ns, j) * (L.col(gs, j) + t1_bar) + r_bar * L.col(lm, j);
-        L.set_col(lm, j, rho_bar - shift);
+        const V rho_bar = L.col(ns, j) * (L.col(gs, j) + t1_bar) + r_bar * L.col(ex, j);
+        L.set_col(ex, j, rho_bar - shift);
         const V qsj = L.col(qs, j);
         L.set_col(mu, j, eta1 * L.col(gm, j) + m_bar * ((L.col(mu, j) / qsj) / qsj));
       }
       L.store(mu, OM);
-      L.store(lm, OL);
+      L.store(ex, OL);
     });
   });
   return {grad_mean, grad_lam};

@@ -15,8 +15,7 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor&, const at::Tensor&, co
                                         double, const at::Tensor&, double, bool);
 std::vector<at::Tensor> kl_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                          const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                         const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                         bool);
+                                         const at::Tensor&, const at::Tensor&, bool);
 std::vector<at::Tensor> softmax_exact_forward(const at::Tensor&, const at::Tensor&, double,
                                               int64_t);
 std::vector<at::Tensor> softmax_exact_backward(const at::Tensor&, const at::Tensor&,
@@ -46,11 +45,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("softmax_exact_backward", &softmax_exact_backward,
         "(grad out, grad v rows or empty, out, log_r, v, slope) -> (grad logits, grad beta)");
   m.def("kl_diag_forward", &kl_diag_forward,
-        "Sec. 3 diagonal: (mean, lam, q_mean, q_std, log q_std, eps rows or empty, eps, beta rows "
-        "or empty, beta, entropy) -> (mean, std, saved [9, rows])");
+        "Sec. 3 diagonal: (mean, lam, q_mean, q_std, log q_std, eps rows or empty, eps, beta rows or empty, "
+        "beta, entropy) -> (mean, std, E = exp(2 rho), saved [9, rows])");
   m.def("kl_diag_backward", &kl_diag_backward,
-        "(g_mean, g_std, mean, lam, q_mean, q_std, log q_std, new std, saved, entropy) -> "
-        "(g_mean, g_lam)");
+        "(g_mean, g_std, mean, q_mean, q_std, new std, E, saved, entropy) -> (g_mean, g_lam)");
   m.def("exp_expm1", &exp_expm1_tensor, "(exp(t), expm1(t)) of a contiguous tensor (tests)");
   m.def("kl_diag_exact_root", &kl_diag_exact_root,
         "exact Sec. 3 diagonal root: (log_lam [k, d], c1 [k], target [k], eta_lo [k], "
