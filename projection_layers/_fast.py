@@ -99,20 +99,21 @@ class _SoftmaxProjectionKernel(torch.autograd.Function):
     @staticmethod
     def forward(ctx, logits, beta_rows, beta, kernels: ModuleType, reference: Callable):
         rows = _no_rows(logits.dtype) if beta_rows is None else beta_rows
-        out, log_p, alpha, gap = kernels.softmax_projection_forward(
-            logits.contiguous(), rows, beta, mixture_alpha_cap(logits.dtype)
+        logits = logits.contiguous()
+        out, alpha, gap = kernels.softmax_projection_forward(
+            logits, rows, beta, mixture_alpha_cap(logits.dtype)
         )
         ctx.kernels, ctx.reference, ctx.beta = kernels, reference, beta
-        ctx.save_for_backward(logits, beta_rows, out, log_p, alpha, gap)
+        ctx.save_for_backward(logits, beta_rows, alpha, gap)
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        logits, beta_rows, out, log_p, alpha, gap = ctx.saved_tensors
+        logits, beta_rows, alpha, gap = ctx.saved_tensors
         if torch.is_grad_enabled():  # create_graph: differentiate the reference graph
             beta = ctx.beta if beta_rows is None else beta_rows
             return _second_order(ctx.reference, logits, grad, beta), None, None, None, None
-        g = ctx.kernels.softmax_projection_backward(grad.contiguous(), out, log_p, alpha, gap)
+        g = ctx.kernels.softmax_projection_backward(grad.contiguous(), logits, alpha, gap)
         return g, None, None, None, None
 
 

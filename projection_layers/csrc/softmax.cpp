@@ -8,19 +8,61 @@
 //   d log p = g s - dH p (log p + 1),  dz = d log p - p sum(d log p).
 #include <ATen/ATen.h>
 
+#include <array>
 #include <cmath>
+#include <limits>
 
 #include "layout.h"
 
 namespace projection_layers {
 
-// beta: one bound per row, or empty to use beta_scalar for every row
+namespace {
+// log_softmax of one row block, as torch's: e_j = exp(z_j - max) into e; returns (max, log sum e,
+// 1 / sum e), so that p_j = e_j / sum e and log p_j = (z_j - max) - log sum e (exact for the
+// largest logit). The forward, the backward and softmax_min_entropy all call this, so the
+// backward's p is the forward's bit for bit.
+template <typename T, typename Layout>
+inline std::array<Vectorized<T>, 3> softmax_row(const Layout& L, const T* z, T* e) {
+  using V = Vectorized<T>;
+  const T neg_inf = -std::numeric_limits<T>::infinity();
+  V mx(neg_inf);
+  for (int64_t j = 0; j < L.cols(); ++j) mx = at::vec::maximum(mx, L.keep(j, L.col(z, j), neg_inf));
+  mx = L.max(mx);
+  V se(T(0));
+  for (int64_t j = 0; j < L.cols(); ++j) {
+    const V ej = (L.col(z, j) - mx).exp();
+    L.set_col(e, j, ej);
+    se = se + L.keep(j, ej, T(0));
+  }
+  se = L.sum(se);
+  return {mx, se.log(), V(T(1)) / se};
+}
+
+// p_j into e and log p_j into z (in place); returns H = -sum p log p (compensated: the output is
+// sensitive to H where alpha is close to 1)
+template <typename T, typename Layout>
+inline Vectorized<T> softmax_row_entropy(const Layout& L, T* z, T* e) {
+  using V = Vectorized<T>;
+  const auto [mx, log_se, inv_se] = softmax_row(L, z, e);
+  CompensatedSum<T> neg_h;
+  for (int64_t j = 0; j < L.cols(); ++j) {
+    const V lp = (L.col(z, j) - mx) - log_se;
+    const V p = L.col(e, j) * inv_se;
+    L.set_col(z, j, lp);
+    L.set_col(e, j, p);
+    neg_h.add(L.keep(j, p * lp, T(0)));
+  }
+  return V(T(0)) - L.sum(neg_h.sum - neg_h.carry);
+}
+}  // namespace
+
+// beta: one bound per row, or empty to use beta_scalar for every row. Returns (out, alpha, gap);
+// the backward recomputes p from the logits (cheaper than a second [rows, n] output).
 std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
                                                    const at::Tensor& beta, double beta_scalar,
                                                    double alpha_cap) {
   const int64_t rows = logits.size(0), n = logits.size(1);
   auto out = at::empty_like(logits);
-  auto log_p_out = at::empty_like(logits);
   auto alpha_out = at::empty({rows}, logits.options());
   auto gap_out = at::empty({rows}, logits.options());
   AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "softmax_projection_forward", [&] {
@@ -30,95 +72,81 @@ std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
     const bool per_row = beta.numel() > 0;
     const T* B = per_row ? beta.data_ptr<T>() : nullptr;
     const V b_all(static_cast<T>(beta_scalar));
-    T *O = out.data_ptr<T>(), *LP = log_p_out.data_ptr<T>();
+    T* O = out.data_ptr<T>();
     T *AL = alpha_out.data_ptr<T>(), *GA = gap_out.data_ptr<T>();
     const V log_n(static_cast<T>(std::log(static_cast<double>(n)))), zero(0), one(1);
     const V inv_n(T(1) / T(n)), cap(static_cast<T>(alpha_cap));
-    const T neg_inf = -std::numeric_limits<T>::infinity();
     for_each_row_block<T>(rows, n, 2, [&](auto& L, T* scratch) {
       T* z = L.buf(scratch, 0);  // logits, then log p
       T* e = L.buf(scratch, 1);  // exp(z - max), then p, then out
       L.load(Z, z);
-      V mx(neg_inf);
-      for (int64_t j = 0; j < L.cols(); ++j) mx = at::vec::maximum(mx, L.keep(j, L.col(z, j), neg_inf));
-      mx = L.max(mx);
-      V se = zero;
-      for (int64_t j = 0; j < L.cols(); ++j) {
-        const V ej = (L.col(z, j) - mx).exp();
-        L.set_col(e, j, ej);
-        se = se + L.keep(j, ej, T(0));
-      }
-      se = L.sum(se);
-      const V log_se = se.log(), inv_se = one / se;
-      CompensatedSum<T> neg_h;  // the output is sensitive to H where alpha is close to 1
-      for (int64_t j = 0; j < L.cols(); ++j) {
-        const V lp = (L.col(z, j) - mx) - log_se;  // as log_softmax: exact for the largest logit
-        const V p = L.col(e, j) * inv_se;
-        L.set_col(z, j, lp);
-        L.set_col(e, j, p);
-        neg_h.add(L.keep(j, p * lp, T(0)));
-      }
-      const V h = zero - L.sum(neg_h.sum - neg_h.carry), b = per_row ? L.row(B) : b_all;
+      const V h = softmax_row_entropy(L, z, e), b = per_row ? L.row(B) : b_all;
       const V on = h < b;
       const V gap = select(on, log_n - h, one);
       V alpha = at::vec::clamp((log_n - b) / gap, zero, cap);
       alpha = select(on, alpha, one);
-      const V rest = (one - alpha) * inv_n;
-      for (int64_t j = 0; j < L.cols(); ++j)
-        L.set_col(e, j, select(on, at::vec::fmadd(alpha, L.col(e, j), rest).log(), L.col(z, j)));
-      L.store(e, O);
-      L.store(z, LP);
+      if (on.zero_mask() == (1 << lanes<T>()) - 1) {  // no row of the block active: out = log p
+        L.store(z, O);
+      } else {
+        const V rest = (one - alpha) * inv_n;
+        for (int64_t j = 0; j < L.cols(); ++j)
+          L.set_col(e, j, select(on, at::vec::fmadd(alpha, L.col(e, j), rest).log(), L.col(z, j)));
+        L.store(e, O);
+      }
       L.put_row(alpha, AL);
       L.put_row(select(on, gap, zero), GA);  // gap 0 marks an inactive row
     });
   });
-  return {out, log_p_out, alpha_out, gap_out};
+  return {out, alpha_out, gap_out};
 }
 
-at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor& out,
-                                       const at::Tensor& log_p, const at::Tensor& alpha,
-                                       const at::Tensor& gap) {
-  const int64_t rows = out.size(0), n = out.size(1);
-  auto g_logits = at::empty_like(out);
-  AT_DISPATCH_FLOATING_TYPES(out.scalar_type(), "softmax_projection_backward", [&] {
+// s = alpha p / pi with pi = alpha p + (1 - alpha) / n (the forward's mixture; 1 where inactive)
+at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor& logits,
+                                       const at::Tensor& alpha, const at::Tensor& gap) {
+  const int64_t rows = logits.size(0), n = logits.size(1);
+  auto g_logits = at::empty_like(logits);
+  AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "softmax_projection_backward", [&] {
     using T = scalar_t;
     using V = Vectorized<T>;
-    const T *G = grad.data_ptr<T>(), *O = out.data_ptr<T>(), *LP = log_p.data_ptr<T>();
+    const T *G = grad.data_ptr<T>(), *Z = logits.data_ptr<T>();
     const T *AL = alpha.data_ptr<T>(), *GA = gap.data_ptr<T>();
     T* DZ = g_logits.data_ptr<T>();
-    const V zero(0), one(1);
+    const V zero(0), one(1), inv_n(T(1) / T(n));
     for_each_row_block<T>(rows, n, 3, [&](auto& L, T* scratch) {
-      T *g = L.buf(scratch, 0), *o = L.buf(scratch, 1), *lp = L.buf(scratch, 2);
+      T *g = L.buf(scratch, 0), *z = L.buf(scratch, 1), *e = L.buf(scratch, 2);
       L.load(G, g);
-      L.load(O, o);
-      L.load(LP, lp);
+      L.load(Z, z);
+      softmax_row_entropy(L, z, e);  // z: log p, e: p (H itself is not needed)
       const V a = L.row(AL), gp = L.row(GA);
       const V on = gp > zero;
-      const V log_a = select(on, a, one).log();
+      const bool none_on = on.zero_mask() == (1 << lanes<T>()) - 1;
+      const V rest = (one - a) * inv_n;
       V sum_g = zero, sum_gs = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
         const V gj = L.col(g, j);
-        const V gs = gj * (log_a + L.col(lp, j) - L.col(o, j)).exp();
-        L.set_col(o, j, gs);  // o now holds g s
+        V gs = gj;
+        if (!none_on) {
+          const V ap = a * L.col(e, j);
+          gs = select(on, gj * (ap / (ap + rest)), gj);
+        }
+        L.set_col(g, j, gs);  // g now holds g s
         sum_g = sum_g + L.keep(j, gj, T(0));
         sum_gs = sum_gs + L.keep(j, gs, T(0));
       }
       sum_g = L.sum(sum_g);
       sum_gs = L.sum(sum_gs);
-      const V rest = select(on, one - a, one);
-      V d_h = (sum_gs - a * (sum_g - sum_gs) / rest) / select(on, gp, one);
+      const V keep = select(on, one - a, one);
+      V d_h = (sum_gs - a * (sum_g - sum_gs) / keep) / select(on, gp, one);
       d_h = select(on, d_h, zero);
       V sum_d = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
-        const V lpj = L.col(lp, j);
-        const V p = lpj.exp();
-        L.set_col(lp, j, p);  // lp now holds p
-        const V dj = L.col(o, j) - d_h * at::vec::fmadd(p, lpj, p);
+        const V p = L.col(e, j);
+        const V dj = L.col(g, j) - d_h * at::vec::fmadd(p, L.col(z, j), p);
         L.set_col(g, j, dj);
         sum_d = sum_d + L.keep(j, dj, T(0));
       }
       sum_d = L.sum(sum_d);
-      for (int64_t j = 0; j < L.cols(); ++j) L.set_col(g, j, L.col(g, j) - L.col(lp, j) * sum_d);
+      for (int64_t j = 0; j < L.cols(); ++j) L.set_col(g, j, L.col(g, j) - L.col(e, j) * sum_d);
       L.store(g, DZ);
     });
   });
@@ -142,26 +170,10 @@ double softmax_min_entropy(const at::Tensor& logits) {
     const T* Z = logits.data_ptr<T>();
     std::vector<T> entropy(static_cast<size_t>(rows));
     T* H = entropy.data();
-    const T neg_inf = -std::numeric_limits<T>::infinity();
     for_each_row_block<T>(rows, n, 2, [&](auto& L, T* scratch) {
       T *z = L.buf(scratch, 0), *e = L.buf(scratch, 1);
       L.load(Z, z);
-      V mx(neg_inf);
-      for (int64_t j = 0; j < L.cols(); ++j)
-        mx = at::vec::maximum(mx, L.keep(j, L.col(z, j), neg_inf));
-      mx = L.max(mx);
-      V se(0);
-      for (int64_t j = 0; j < L.cols(); ++j) {
-        const V ej = (L.col(z, j) - mx).exp();
-        L.set_col(e, j, ej);
-        se = se + L.keep(j, ej, T(0));
-      }
-      se = L.sum(se);
-      const V log_se = se.log(), inv_se = V(T(1)) / se;
-      CompensatedSum<T> neg_h;
-      for (int64_t j = 0; j < L.cols(); ++j)
-        neg_h.add(L.keep(j, L.col(e, j) * inv_se * ((L.col(z, j) - mx) - log_se), T(0)));
-      L.put_row(V(T(0)) - L.sum(neg_h.sum - neg_h.carry), H);
+      L.put_row(softmax_row_entropy(L, z, e), H);
     });
     T lowest = H[0];  // NaN-propagating, as torch's min
     for (int64_t r = 1; r < rows; ++r) lowest = (H[r] < lowest || H[r] != H[r]) ? H[r] : lowest;
