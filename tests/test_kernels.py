@@ -413,3 +413,25 @@ def test_the_kernels_expm1_is_within_2_ulp(dtype):
     torch.testing.assert_close(
         _kernels._load().exp_expm1(special)[1], torch.expm1(special), equal_nan=True
     )
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_kernels_log_is_within_1_ulp(dtype):
+    # fast_log (csrc/vmath.h) replaces Sleef's log in the soft-max and KL kernels with AVX-512:
+    # checked around 1 (both sides of the sqrt(2) switch), over the whole normal and denormal
+    # range, and at the special values
+    fi = torch.finfo(dtype)
+    x = torch.cat(
+        [
+            torch.linspace(0.5, 2, 400_001, dtype=torch.float64),
+            torch.logspace(
+                math.log10(fi.tiny) - 5, math.log10(fi.max) - 0.01, 200_000, dtype=torch.float64
+            ),
+        ]
+    ).to(dtype)
+    x = x[x > 0]
+    ref = torch.log(x.double())  # for float64 torch's own (correctly rounded here)
+    ulps = (_kernels._load().fast_log(x).double() - ref).abs() / (ref.abs() * fi.eps)
+    assert float(ulps[ref != 0].max()) <= 1.0  # printed 0.65 (float32), 0.99999 (float64)
+    special = torch.tensor([0.0, -0.0, -1.0, math.inf, -math.inf, math.nan, 1.0], dtype=dtype)
+    torch.testing.assert_close(_kernels._load().fast_log(special), special.log(), equal_nan=True)

@@ -124,7 +124,7 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
           V out = L.col(qs, j) * mix.sqrt();
           if (any_off) out = select(on, out, (L.col(lm, j) + s).exp());
           L.set_col(lq, j, out);  // lq now holds the new std
-          sum_mix = sum_mix + L.keep(j, select(on, mix.log(), zero), T(0));
+          sum_mix = sum_mix + L.keep(j, select(on, fast_log(mix), zero), T(0));
         }
       } else {
         const V log_keep = (zero - eta).log1p(), log_eta = eta.log();
@@ -245,6 +245,22 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
     });
   });
   return {grad_mean, grad_lam};
+}
+
+// log(x) of a contiguous tensor by fast_log (for the tests of its accuracy)
+at::Tensor fast_log_tensor(const at::Tensor& t) {
+  auto out = at::empty_like(t);
+  AT_DISPATCH_FLOATING_TYPES(t.scalar_type(), "fast_log", [&] {
+    using V = Vectorized<scalar_t>;
+    const int64_t n = t.numel(), w = V::size();
+    const scalar_t* src = t.data_ptr<scalar_t>();
+    scalar_t* dst = out.data_ptr<scalar_t>();
+    for (int64_t i = 0; i < n; i += w) {
+      const int k = static_cast<int>(std::min<int64_t>(w, n - i));
+      fast_log(V::loadu(src + i, k)).store(dst + i, k);
+    }
+  });
+  return out;
 }
 
 // (exp(t), expm1(t)) of a contiguous tensor by exp_expm1 (for the tests of its accuracy)

@@ -24,6 +24,7 @@ std::vector<at::Tensor> softmax_exact_backward(const at::Tensor&, const at::Tens
 std::vector<at::Tensor> kl_diag_exact_root(const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                            const at::Tensor&, int64_t, bool);
 std::vector<at::Tensor> exp_expm1_tensor(const at::Tensor&);
+at::Tensor fast_log_tensor(const at::Tensor&);
 double softmax_min_entropy(const at::Tensor&);
 at::Tensor softmax_projected_logits(const at::Tensor&, double, double);
 }  // namespace projection_layers
@@ -51,6 +52,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("kl_diag_backward", &kl_diag_backward,
         "(g_mean, g_std, mean, q_mean, q_std, new std, E, saved, entropy) -> (g_mean, g_lam)");
   m.def("exp_expm1", &exp_expm1_tensor, "(exp(t), expm1(t)) of a contiguous tensor (tests)");
+  m.def("fast_log", &fast_log_tensor, "log of a contiguous tensor as the kernels take it (tests)");
   m.def("kl_diag_exact_root", &kl_diag_exact_root,
         "exact Sec. 3 diagonal root: (log_lam [k, d], c1 [k], target [k], eta_lo [k], "
         "newton steps, correct) -> (log_eta, log_gamma, dlog [k, d], dc) and, if correct, "

@@ -13,46 +13,38 @@
 #include <limits>
 
 #include "layout.h"
+#include "vmath.h"
 
 namespace projection_layers {
 
 namespace {
 // log_softmax of one row block, as torch's: e_j = exp(z_j - max) into e; returns (max, log sum e,
-// 1 / sum e), so that p_j = e_j / sum e and log p_j = (z_j - max) - log sum e (exact for the
-// largest logit). The forward, the backward and softmax_min_entropy all call this, so the
-// backward's p is the forward's bit for bit.
-template <typename T, typename Layout>
-inline std::array<Vectorized<T>, 3> softmax_row(const Layout& L, const T* z, T* e) {
+// 1 / sum e, H), so that p_j = e_j / sum e and log p_j = (z_j - max) - log sum e (exact for the
+// largest logit). With kEntropy, H = -sum p log p = log sum e - (sum e_j (z_j - max)) / sum e
+// (two non-negative terms, the sum's terms all of one sign; compensated, since the output is
+// sensitive to H where alpha is close to 1), else H = 0. The forward, the backward and
+// softmax_min_entropy all call this, so the backward's p is the forward's bit for bit.
+template <bool kEntropy, typename T, typename Layout>
+inline std::array<Vectorized<T>, 4> softmax_row(const Layout& L, const T* z, T* e) {
   using V = Vectorized<T>;
   const T neg_inf = -std::numeric_limits<T>::infinity();
   V mx(neg_inf);
   for (int64_t j = 0; j < L.cols(); ++j) mx = at::vec::maximum(mx, L.keep(j, L.col(z, j), neg_inf));
   mx = L.max(mx);
   V se(T(0));
+  CompensatedSum<T> ez;
   for (int64_t j = 0; j < L.cols(); ++j) {
-    const V ej = (L.col(z, j) - mx).exp();
+    const V zj = L.col(z, j) - mx;
+    const V ej = zj.exp();
     L.set_col(e, j, ej);
     se = se + L.keep(j, ej, T(0));
+    if constexpr (kEntropy) ez.add(L.keep(j, ej * zj, T(0)));
   }
   se = L.sum(se);
-  return {mx, se.log(), V(T(1)) / se};
-}
-
-// p_j into e and log p_j into z (in place); returns H = -sum p log p (compensated: the output is
-// sensitive to H where alpha is close to 1)
-template <typename T, typename Layout>
-inline Vectorized<T> softmax_row_entropy(const Layout& L, T* z, T* e) {
-  using V = Vectorized<T>;
-  const auto [mx, log_se, inv_se] = softmax_row(L, z, e);
-  CompensatedSum<T> neg_h;
-  for (int64_t j = 0; j < L.cols(); ++j) {
-    const V lp = (L.col(z, j) - mx) - log_se;
-    const V p = L.col(e, j) * inv_se;
-    L.set_col(z, j, lp);
-    L.set_col(e, j, p);
-    neg_h.add(L.keep(j, p * lp, T(0)));
-  }
-  return V(T(0)) - L.sum(neg_h.sum - neg_h.carry);
+  const V log_se = fast_log(se), inv_se = V(T(1)) / se;
+  V h(T(0));
+  if constexpr (kEntropy) h = log_se - L.sum(ez.sum - ez.carry) * inv_se;
+  return {mx, log_se, inv_se, h};
 }
 }  // namespace
 
@@ -78,19 +70,23 @@ std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
     const V inv_n(T(1) / T(n)), cap(static_cast<T>(alpha_cap));
     for_each_row_block<T>(rows, n, 2, [&](auto& L, T* scratch) {
       T* z = L.buf(scratch, 0);  // logits, then log p
-      T* e = L.buf(scratch, 1);  // exp(z - max), then p, then out
+      T* e = L.buf(scratch, 1);  // exp(z - max), then out
       L.load(Z, z);
-      const V h = softmax_row_entropy(L, z, e), b = per_row ? L.row(B) : b_all;
+      const auto [mx, log_se, inv_se, h] = softmax_row<true>(L, z, e);
+      const V b = per_row ? L.row(B) : b_all;
       const V on = h < b;
       const V gap = select(on, log_n - h, one);
       V alpha = at::vec::clamp((log_n - b) / gap, zero, cap);
       alpha = select(on, alpha, one);
       if (on.zero_mask() == (1 << lanes<T>()) - 1) {  // no row of the block active: out = log p
+        for (int64_t j = 0; j < L.cols(); ++j) L.set_col(z, j, (L.col(z, j) - mx) - log_se);
         L.store(z, O);
       } else {
-        const V rest = (one - alpha) * inv_n;
-        for (int64_t j = 0; j < L.cols(); ++j)
-          L.set_col(e, j, select(on, at::vec::fmadd(alpha, L.col(e, j), rest).log(), L.col(z, j)));
+        const V a_inv_se = alpha * inv_se, rest = (one - alpha) * inv_n;
+        for (int64_t j = 0; j < L.cols(); ++j) {
+          const V mix = at::vec::fmadd(a_inv_se, L.col(e, j), rest);
+          L.set_col(e, j, select(on, fast_log(mix), (L.col(z, j) - mx) - log_se));
+        }
         L.store(e, O);
       }
       L.put_row(alpha, AL);
@@ -116,7 +112,8 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
       T *g = L.buf(scratch, 0), *z = L.buf(scratch, 1), *e = L.buf(scratch, 2);
       L.load(G, g);
       L.load(Z, z);
-      softmax_row_entropy(L, z, e);  // z: log p, e: p (H itself is not needed)
+      const auto row = softmax_row<false>(L, z, e);
+      const V mx = row[0], log_se = row[1], inv_se = row[2];
       const V a = L.row(AL), gp = L.row(GA);
       const V on = gp > zero;
       const bool none_on = on.zero_mask() == (1 << lanes<T>()) - 1;
@@ -124,9 +121,11 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
       V sum_g = zero, sum_gs = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
         const V gj = L.col(g, j);
+        const V p = L.col(e, j) * inv_se;
+        L.set_col(e, j, p);  // e now holds p
         V gs = gj;
         if (!none_on) {
-          const V ap = a * L.col(e, j);
+          const V ap = a * p;
           gs = select(on, gj * (ap / (ap + rest)), gj);
         }
         L.set_col(g, j, gs);  // g now holds g s
@@ -140,8 +139,8 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
       d_h = select(on, d_h, zero);
       V sum_d = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
-        const V p = L.col(e, j);
-        const V dj = L.col(g, j) - d_h * at::vec::fmadd(p, L.col(z, j), p);
+        const V p = L.col(e, j), lp = (L.col(z, j) - mx) - log_se;
+        const V dj = L.col(g, j) - d_h * at::vec::fmadd(p, lp, p);
         L.set_col(g, j, dj);
         sum_d = sum_d + L.keep(j, dj, T(0));
       }
@@ -173,7 +172,7 @@ double softmax_min_entropy(const at::Tensor& logits) {
     for_each_row_block<T>(rows, n, 2, [&](auto& L, T* scratch) {
       T *z = L.buf(scratch, 0), *e = L.buf(scratch, 1);
       L.load(Z, z);
-      L.put_row(softmax_row_entropy(L, z, e), H);
+      L.put_row(softmax_row<true>(L, z, e)[3], H);
     });
     T lowest = H[0];  // NaN-propagating, as torch's min
     for (int64_t r = 1; r < rows; ++r) lowest = (H[r] < lowest || H[r] != H[r]) ? H[r] : lowest;

@@ -1,9 +1,11 @@
-// Vector math the kernels need beyond at::vec: exp and expm1 of one argument together.
+// Vector math the kernels need beyond at::vec: exp and expm1 of one argument together, and a log
+// that is cheaper than at::vec's (Sleef) on AVX-512.
 #pragma once
 
 #include <ATen/cpu/vec/vec.h>
 
 #include <array>
+#include <limits>
 
 namespace projection_layers {
 
@@ -28,6 +30,57 @@ inline void exp_expm1(const at::vec::Vectorized<T>& t, at::vec::Vectorized<T>& e
   for (int k = kTerms - 1; k >= 2; --k) p = at::vec::fmadd(p, t, V(inv_fact[k]));
   const V poly = at::vec::fmadd(t * t, p, t);
   x = V::blendv(e - V(T(1)), poly, t.abs() < V(T(0.34657359027997264)));
+}
+
+// log(x) within 1 ulp, cheaper than at::vec's (Sleef) with AVX-512: x = m 2^k with m in
+// [sqrt(1/2), sqrt(2)) from getmant/getexp (denormals included), then fdlibm's log1p(f = m - 1)
+// and k ln 2 in two parts. log(0) = -inf, log(inf) = inf, log(x < 0) = log(NaN) = NaN. Other
+// instruction sets use at::vec's log. (Cephes' division-free polynomial measured 3x slower here.)
+template <typename T>
+inline at::vec::Vectorized<T> fast_log(const at::vec::Vectorized<T>& x) {
+#if defined(CPU_CAPABILITY_AVX512)
+  using V = at::vec::Vectorized<T>;
+  constexpr bool kFloat = sizeof(T) == 4;
+  const V one(T(1)), half(T(0.5)), sqrt2(T(1.4142135623730951));
+  V m, k;
+  if constexpr (kFloat) {
+    m = _mm512_getmant_ps(x, _MM_MANT_NORM_1_2, _MM_MANT_SIGN_nan);
+    k = _mm512_getexp_ps(x);
+  } else {
+    m = _mm512_getmant_pd(x, _MM_MANT_NORM_1_2, _MM_MANT_SIGN_nan);
+    k = _mm512_getexp_pd(x);
+  }
+  const V big = m >= sqrt2;  // exact: halving m and adding 1 to k
+  m = V::blendv(m, m * half, big);
+  k = V::blendv(k, k + one, big);
+  // fdlibm: s = f / (2 + f), log1p(f) = f - f^2/2 + s (f^2/2 + R(s^2))
+  const V f = m - one;
+  const V s = f / (V(T(2)) + f), z = s * s, w = z * z;
+  using at::vec::fmadd;
+  V r;
+  if constexpr (kFloat) {  // FreeBSD e_logf.c
+    r = w * fmadd(w, V(T(0.24279078841)), V(T(0.40000972152))) +
+        z * fmadd(w, V(T(0.28498786688)), V(T(0.66666662693)));
+  } else {  // fdlibm e_log.c
+    const V t1 = w * fmadd(w, fmadd(w, V(1.531383769920937332e-01), V(2.222219843214978396e-01)),
+                           V(3.999999999940941908e-01));
+    const V t2 = z * fmadd(w,
+                           fmadd(w, fmadd(w, V(1.479819860511658591e-01), V(1.818357216161805012e-01)),
+                                 V(2.857142874366239149e-01)),
+                           V(6.666666666666735130e-01));
+    r = t1 + t2;
+  }
+  const V ln2_hi(kFloat ? T(6.9313812256e-01) : T(6.93147180369123816490e-01));
+  const V ln2_lo(kFloat ? T(9.0580006145e-06) : T(1.90821492927058770002e-10));
+  const V hfsq = half * f * f;
+  V out = k * ln2_hi - ((hfsq - fmadd(s, hfsq + r, k * ln2_lo)) - f);
+  const V inf(std::numeric_limits<T>::infinity());
+  out = V::blendv(out, V(-std::numeric_limits<T>::infinity()), x == V(T(0)));
+  out = V::blendv(out, inf, x == inf);
+  return out;  // x < 0 or NaN: getmant gave NaN, and NaN propagates
+#else
+  return x.log();
+#endif
 }
 
 }  // namespace projection_layers
