@@ -71,6 +71,10 @@ struct TileLayout {
   int64_t d = 0;
   int64_t r0 = 0;
   int nr = 0;
+  // AVX-512: for full tiles, element e of the tile in row-major order is scratch entry
+  // store_index[e] (column-major); store() then gathers from scratch (L1) and writes whole
+  // vectors, which costs less than scattering into the tensor. Null: scatter.
+  const int32_t* store_index = nullptr;
 
   int64_t cols() const { return d; }
   T* buf(T* scratch, int k) const { return scratch + k * d * W; }
@@ -115,6 +119,19 @@ struct TileLayout {
       return;
     }
 #if defined(CPU_CAPABILITY_AVX512)
+    if (nr == W && store_index != nullptr) {
+      for (int64_t k = 0; k < d; ++k) {
+        if constexpr (sizeof(T) == 4) {
+          const __m512i index = _mm512_loadu_si512(store_index + k * W);
+          _mm512_storeu_ps(base + k * W, _mm512_i32gather_ps(index, b, 4));
+        } else {
+          const __m256i index =
+              _mm256_loadu_si256(reinterpret_cast<const __m256i*>(store_index + k * W));
+          _mm512_storeu_pd(base + k * W, _mm512_i32gather_pd(index, b, 8));
+        }
+      }
+      return;
+    }
     if (nr == W) {
       if constexpr (sizeof(T) == 4) {
         const __m512i index = _mm512_mullo_epi32(
@@ -244,6 +261,12 @@ inline void for_each_row_block(int64_t rows, int64_t d, int n_buffers, const Bod
       std::vector<T> scratch(static_cast<size_t>(n_buffers) * std::max<int64_t>(d, 1) * W);
       TileLayout<T> L;
       L.d = d;
+#if defined(CPU_CAPABILITY_AVX512)
+      std::vector<int32_t> store_index(static_cast<size_t>(d * W));
+      for (int64_t e = 0; e < d * W; ++e)
+        store_index[e] = static_cast<int32_t>((e % d) * W + e / d);
+      L.store_index = store_index.data();
+#endif
       for (int64_t t = t0; t < t1; ++t) {
         L.r0 = t * W;
         L.nr = static_cast<int>(std::min<int64_t>(W, rows - L.r0));
