@@ -246,30 +246,36 @@ def entropy_projection_diag_fast(
     return std.reshape(*batch, d)
 
 
+def _kl_diag_kernel(kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy):
+    """``kl_diag_forward`` on ``[rows, d]``: (new mean, new std, E = exp(2 rho), saved [9, rows])
+    (the per-row record of ``csrc/kl_diag.cpp``)."""
+    e_rows = _no_rows(mean.dtype) if eps_rows is None else eps_rows
+    b_rows = _no_rows(mean.dtype) if beta_rows is None else beta_rows
+    return kernels.kl_diag_forward(
+        mean, lam, q_mean, q_std, q_std.log(), e_rows, eps, b_rows, beta, entropy
+    )
+
+
 class _KLDiagProjectionKernel(torch.autograd.Function):
     """The diagonal KL projections of Sec. 3 on ``[rows, d]`` in the fused CPU kernels
     (``csrc/kl_diag.cpp``; its math in ``csrc/kl_diag_math.md``). Gradients flow to the mean and
-    lam only (q, eps and beta are constants here: the callers check)."""
+    lam only (q, eps and beta are constants here: the callers check). The third output is the
+    kernel's per-row record (non-differentiable; the exact variants read it)."""
 
     @staticmethod
     def forward(
         ctx, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy, kernels, reference
     ):
-        e_rows = _no_rows(mean.dtype) if eps_rows is None else eps_rows
-        b_rows = _no_rows(mean.dtype) if beta_rows is None else beta_rows
-        new_mean, new_std, big_e, saved = kernels.kl_diag_forward(
-            mean, lam, q_mean, q_std, q_std.log(), e_rows, eps, b_rows, beta, entropy
+        new_mean, new_std, big_e, saved = _kl_diag_kernel(
+            kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy
         )
         ctx.kernels, ctx.reference, ctx.entropy = kernels, reference, entropy
         ctx.save_for_backward(mean, lam, q_mean, q_std, new_std, big_e, saved)
-        # rows where the KL bound is active and the mean kept: the closed form lands inside there
-        inside = (saved[0] > 0) & (saved[8] == 0)
-        eta = saved[2].clone()  # the closed-form eta2 (0 where inactive)
-        ctx.mark_non_differentiable(inside, eta)
-        return new_mean, new_std, inside, eta
+        ctx.mark_non_differentiable(saved)
+        return new_mean, new_std, saved
 
     @staticmethod
-    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None, _g_inside: None, _g_eta: None):
+    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None, _g_saved: None):
         mean, lam, q_mean, q_std, new_std, big_e, saved = ctx.saved_tensors
         g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
         g_std = torch.zeros_like(new_std) if g_std is None else g_std
@@ -341,10 +347,18 @@ def kl_diag_projection_fast(
         outs = reference(m.reshape(*batch, d), lm.reshape(*batch, d))
         return tuple(o.expand(*batch, d).reshape(-1, d) for o in outs)
 
-    new_mean, new_std, inside, eta = _KLDiagProjectionKernel.apply(
-        *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, kernels, flat_reference
-    )
+    if torch.is_grad_enabled() and (mean.requires_grad or lam.requires_grad):
+        new_mean, new_std, saved = _KLDiagProjectionKernel.apply(
+            *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, kernels, flat_reference
+        )
+    else:  # no graph to record: the kernel alone (an autograd.Function costs ~20 us per call)
+        new_mean, new_std, _, saved = _kl_diag_kernel(
+            kernels, *flat, eps_rows, eps_f, beta_rows, beta_f, entropy
+        )
     if refine is not None:
+        # rows where the KL bound is active and the mean kept: the closed form lands inside there
+        inside = (saved[0] > 0) & (saved[8] == 0)
+        eta = saved[2]  # the closed-form eta2 (0 where inactive)
         index = inside.nonzero().squeeze(-1)
         if index.numel() > 0:
             sub_eps = eps_f if eps_rows is None else eps_rows[index]

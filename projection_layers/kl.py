@@ -223,8 +223,6 @@ def entropy_kl_projection(
     """
     check_eps_beta(eps, beta)
     diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
-    eps_t = as_bound(eps, q_mean)
-    beta_t = as_bound(beta, q_mean)
     if diagonal:
         if is_plain_eager(mean_param):
             fused = kl_diag_projection_fast(
@@ -235,12 +233,22 @@ def entropy_kl_projection(
                 eps,
                 beta,
                 True,
-                lambda m, lam: _entropy_kl_diag(m, lam, q_mean, q_scale_tril, eps_t, beta_t, False),
+                lambda m, lam: _entropy_kl_diag(
+                    m,
+                    lam,
+                    q_mean,
+                    q_scale_tril,
+                    as_bound(eps, q_mean),
+                    as_bound(beta, q_mean),
+                    False,
+                ),
                 _refine_entropy_kl if exact else None,
             )
             if fused is not None:
                 return fused
+        eps_t, beta_t = as_bound(eps, q_mean), as_bound(beta, q_mean)
         return _entropy_kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, beta_t, exact)
+    eps_t, beta_t = as_bound(eps, q_mean), as_bound(beta, q_mean)
     q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
     lam = torch.diagonal(tril_param, dim1=-2, dim2=-1)
     log_diag = lam + entropy_loss_shift(lam, q_log_diag, beta_t).unsqueeze(-1)
@@ -270,7 +278,6 @@ def kl_projection(
     """
     check_positive("eps", eps)
     diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
-    eps_t = as_bound(eps, q_mean)
     if diagonal:
         if is_plain_eager(mean_param):
             fused = kl_diag_projection_fast(
@@ -281,12 +288,13 @@ def kl_projection(
                 eps,
                 0.0,
                 False,
-                lambda m, lam: _kl_diag(m, lam, q_mean, q_scale_tril, eps_t, False),
+                lambda m, lam: _kl_diag(m, lam, q_mean, q_scale_tril, as_bound(eps, q_mean), False),
                 _refine_kl if exact else None,
             )
             if fused is not None:
                 return fused
-        return _kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, exact)
+        return _kl_diag(mean_param, tril_param, q_mean, q_scale_tril, as_bound(eps, q_mean), exact)
+    eps_t = as_bound(eps, q_mean)
     log_diag = torch.diagonal(tril_param, dim1=-2, dim2=-1)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
     dampen_full = dampen_exact_full if exact else _dampen_full

@@ -8,6 +8,8 @@ tensor) need to read the data, so they are skipped inside ``torch.func`` transfo
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -80,7 +82,7 @@ def check_cholesky_diagonal(name: str, diag: Tensor) -> None:
     # one reduction pass (this runs on every call, and four passes cost as much as a fused
     # projection); a NaN makes both extremes NaN, which fails both comparisons
     lo, hi = torch.aminmax(diag)
-    if not bool((lo > 0) & (hi < float("inf"))):
+    if not (lo.item() > 0 and hi.item() < math.inf):  # two item()s cost less than tensor ops
         bad = diag[~((diag > 0) & torch.isfinite(diag))].flatten()[:3].tolist()
         raise ValueError(
             f"{name} must have a positive, finite diagonal (allowed range (0, inf)); "
