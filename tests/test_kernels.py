@@ -392,7 +392,7 @@ def test_softmax_projected_logits_checks_its_bound():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_the_kernels_expm1_is_within_2_ulp(dtype):
+def test_the_kernels_exp_and_expm1_are_within_1_and_2_ulp(dtype):
     # exp_expm1 (csrc/vmath.h) replaces Sleef's expm1 in the KL kernels: its polynomial below
     # ln(2)/2, exp - 1 above; checked on both sides of the switch, tiny arguments and extremes
     gen = torch.Generator().manual_seed(0)
@@ -404,14 +404,27 @@ def test_the_kernels_expm1_is_within_2_ulp(dtype):
             -torch.logspace(-30, 0, 1000, dtype=torch.float64),
         ]
     ).to(dtype)
-    _, x = _kernels._load().exp_expm1(t)
+    e, x = _kernels._load().exp_expm1(t)
     ref = torch.expm1(t.double())  # for float64 torch's own (within 1 ulp)
     finite = torch.isfinite(ref.to(dtype)) & (ref != 0)
     ulps = (x.double() - ref).abs() / (ref.abs() * torch.finfo(dtype).eps)
-    assert float(ulps[finite].max()) <= 2.0  # printed 1.87 (float32), 1.98 (float64)
+    assert float(ulps[finite].max()) <= 2.0  # printed 1.74 (float32), 1.98 (float64)
     special = torch.tensor([0.0, math.inf, -math.inf, math.nan, -200.0, 40.0], dtype=dtype)
     torch.testing.assert_close(
         _kernels._load().exp_expm1(special)[1], torch.expm1(special), equal_nan=True
+    )
+    # the exp (fast_exp) over the whole range, denormal results included
+    fi = torch.finfo(dtype)
+    top = math.log(fi.max)
+    t = torch.linspace(math.log(fi.tiny) - 15, top, 400_001, dtype=torch.float64).to(dtype)
+    e, _ = _kernels._load().exp_expm1(t)
+    ref = torch.exp(t.double())
+    normal = (ref >= fi.tiny) & torch.isfinite(ref.to(dtype))
+    assert float(((e.double() - ref).abs() / (ref * fi.eps))[normal].max()) <= 1.0
+    # below the normal range: within one unit of the smallest denormal
+    assert float((e.double() - ref).abs()[ref < fi.tiny].max()) <= fi.tiny * fi.eps
+    torch.testing.assert_close(
+        _kernels._load().exp_expm1(special)[0], torch.exp(special), equal_nan=True
     )
 
 

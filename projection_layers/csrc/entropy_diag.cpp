@@ -5,6 +5,7 @@
 #include <ATen/ATen.h>
 
 #include "layout.h"
+#include "vmath.h"
 
 namespace projection_layers {
 
@@ -32,7 +33,7 @@ std::vector<at::Tensor> entropy_diag_forward(const at::Tensor& lam, const at::Te
       V shift = (c - L.sum(sum)) * inv_d;
       const V on = equality ? all_true<T>() : (shift > zero);
       shift = select(on, shift, zero);
-      for (int64_t j = 0; j < L.cols(); ++j) L.set_col(x, j, (L.col(x, j) + shift).exp_u20());
+      for (int64_t j = 0; j < L.cols(); ++j) L.set_col(x, j, fast_exp(L.col(x, j) + shift));
       L.store(x, S);
       L.put_row(select(on, one, zero), A);
     });

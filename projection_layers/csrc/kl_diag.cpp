@@ -116,13 +116,13 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       const bool direct = ((hi < V(kSafeHalfExp<T>)) & (lo > V(-kSafeHalfExp<T>))).zero_mask() == 0;
       V sum_mix = zero;
       if (none_on) {
-        for (int64_t j = 0; j < L.cols(); ++j) L.set_col(lq, j, (L.col(lm, j) + s).exp());
+        for (int64_t j = 0; j < L.cols(); ++j) L.set_col(lq, j, fast_exp(L.col(lm, j) + s));
       } else if (direct) {
         const V keep = one - eta;
         for (int64_t j = 0; j < L.cols(); ++j) {
           const V mix = at::vec::fmadd(eta, L.col(ex, j), keep);
           V out = L.col(qs, j) * mix.sqrt();
-          if (any_off) out = select(on, out, (L.col(lm, j) + s).exp());
+          if (any_off) out = select(on, out, fast_exp(L.col(lm, j) + s));
           L.set_col(lq, j, out);  // lq now holds the new std
           sum_mix = sum_mix + L.keep(j, select(on, fast_log(mix), zero), T(0));
         }

@@ -32,18 +32,21 @@ inline std::array<Vectorized<T>, 4> softmax_row(const Layout& L, const T* z, T* 
   for (int64_t j = 0; j < L.cols(); ++j) mx = at::vec::maximum(mx, L.keep(j, L.col(z, j), neg_inf));
   mx = L.max(mx);
   V se(T(0));
-  CompensatedSum<T> ez;
+  CompensatedSum<T> ez[2];  // even and odd columns: two dependency chains of half the length
   for (int64_t j = 0; j < L.cols(); ++j) {
     const V zj = L.col(z, j) - mx;
-    const V ej = zj.exp();
+    const V ej = fast_exp(zj);
     L.set_col(e, j, ej);
     se = se + L.keep(j, ej, T(0));
-    if constexpr (kEntropy) ez.add(L.keep(j, ej * zj, T(0)));
+    if constexpr (kEntropy) ez[j & 1].add(L.keep(j, ej * zj, T(0)));
   }
   se = L.sum(se);
   const V log_se = fast_log(se), inv_se = V(T(1)) / se;
   V h(T(0));
-  if constexpr (kEntropy) h = log_se - L.sum(ez.sum - ez.carry) * inv_se;
+  if constexpr (kEntropy) {
+    const V sum_ez = (ez[0].sum - ez[0].carry) + (ez[1].sum - ez[1].carry);
+    h = log_se - L.sum(sum_ez) * inv_se;
+  }
   return {mx, log_se, inv_se, h};
 }
 }  // namespace

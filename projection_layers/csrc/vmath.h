@@ -1,5 +1,5 @@
-// Vector math the kernels need beyond at::vec: exp and expm1 of one argument together, and a log
-// that is cheaper than at::vec's (Sleef) on AVX-512.
+// Vector math the kernels need beyond at::vec: inline exp and log cheaper than at::vec's (Sleef)
+// with AVX-512, and exp and expm1 of one argument together.
 #pragma once
 
 #include <ATen/cpu/vec/vec.h>
@@ -8,6 +8,52 @@
 #include <limits>
 
 namespace projection_layers {
+
+// exp(x) within 1 ulp, inline (at::vec's Sleef exp is a call, around which the compiler spills
+// every live vector register) with AVX-512: n = round(x log2 e), r = x - n ln 2 (two parts),
+// Taylor polynomial of e^r on |r| <= ln(2)/2 (through r^7 for float, r^13 for double: truncation
+// below half an ulp), then scalef(p, n) = p 2^n, which handles overflow and denormal results.
+// x is clamped first (NaN kept): exp(-inf) = 0, exp(inf) = inf. Other instruction sets use
+// at::vec's exp.
+template <typename T>
+inline at::vec::Vectorized<T> fast_exp(const at::vec::Vectorized<T>& x) {
+#if defined(CPU_CAPABILITY_AVX512)
+  using V = at::vec::Vectorized<T>;
+  using at::vec::fmadd;
+  constexpr bool kFloat = sizeof(T) == 4;
+  constexpr int kTerms = kFloat ? 7 : 13;
+  constexpr auto inv_fact = [] {
+    std::array<T, kTerms + 1> c{};
+    double f = 1.0;
+    for (int k = 0; k <= kTerms; ++k) c[k] = static_cast<T>(1.0 / (f *= (k > 0 ? k : 1)));
+    return c;
+  }();
+  const V lo(kFloat ? T(-104) : T(-746)), hi(kFloat ? T(89) : T(710));
+  V n, xc, r;
+  if constexpr (kFloat) {
+    xc = _mm512_min_ps(_mm512_max_ps(x, lo), hi);
+    n = _mm512_roundscale_ps(xc * V(T(1.4426950408889634)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    r = fmadd(n, V(T(-6.93145752e-1)), xc);  // ln 2 = 6.93145752e-1 + 1.42860677e-6
+    r = fmadd(n, V(T(-1.42860677e-6)), r);
+  } else {
+    xc = _mm512_min_pd(_mm512_max_pd(x, lo), hi);
+    n = _mm512_roundscale_pd(xc * V(T(1.4426950408889634)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    r = fmadd(n, V(T(-6.93147180369123816490e-01)), xc);
+    r = fmadd(n, V(T(-1.90821492927058770002e-10)), r);
+  }
+  V p(inv_fact[kTerms]);
+  for (int k = kTerms - 1; k >= 0; --k) p = fmadd(p, r, V(inv_fact[k]));
+  V out;
+  if constexpr (kFloat) {
+    out = _mm512_scalef_ps(p, n);
+  } else {
+    out = _mm512_scalef_pd(p, n);
+  }
+  return V::blendv(out, x, x != x);  // NaN in, NaN out
+#else
+  return x.exp();
+#endif
+}
 
 // exp(t) and expm1(t) from one exp: expm1 = exp - 1 where |t| >= ln(2)/2 (the subtraction then
 // loses at most a factor 1 / (1 - e^{-ln2/2}) ~ 3.4 of exp's 1-ulp error), and its Taylor
@@ -18,7 +64,7 @@ inline void exp_expm1(const at::vec::Vectorized<T>& t, at::vec::Vectorized<T>& e
                       at::vec::Vectorized<T>& x) {
   using V = at::vec::Vectorized<T>;
   constexpr int kTerms = sizeof(T) == 4 ? 8 : 13;  // highest power of t
-  e = t.exp();
+  e = fast_exp(t);
   // Horner on 1/k!: p = 1/2! + t (1/3! + t (...)), expm1 = t + t^2 p
   constexpr auto inv_fact = [] {
     std::array<T, kTerms + 1> c{};
