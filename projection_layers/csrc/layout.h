@@ -22,6 +22,7 @@
 #include <ATen/cpu/vec/vec.h>
 
 #include <algorithm>
+#include <array>
 #include <cstdint>
 #include <cstring>
 #include <limits>
@@ -248,6 +249,16 @@ struct RowLayout {
   }
 };
 
+// TileLayout::store_index for rows of d (full tiles, d > 1): element e of a tile in row-major
+// order is scratch entry (e % d) W + e / d
+template <typename T>
+inline std::vector<int32_t> tile_store_index(int64_t d) {
+  constexpr int W = lanes<T>();
+  std::vector<int32_t> index(static_cast<size_t>(d * W));
+  for (int64_t e = 0; e < d * W; ++e) index[e] = static_cast<int32_t>((e % d) * W + e / d);
+  return index;
+}
+
 // Runs body(L, scratch) over all rows of a [rows, d] problem in the layout chosen by d, in
 // parallel chunks; scratch holds n_buffers buffers (L.buf(scratch, k)) for the calling thread.
 template <typename T, typename Body>
@@ -262,9 +273,7 @@ inline void for_each_row_block(int64_t rows, int64_t d, int n_buffers, const Bod
       TileLayout<T> L;
       L.d = d;
 #if defined(CPU_CAPABILITY_AVX512)
-      std::vector<int32_t> store_index(static_cast<size_t>(d * W));
-      for (int64_t e = 0; e < d * W; ++e)
-        store_index[e] = static_cast<int32_t>((e % d) * W + e / d);
+      const std::vector<int32_t> store_index = tile_store_index<T>(d);
       L.store_index = store_index.data();
 #endif
       for (int64_t t = t0; t < t1; ++t) {
@@ -282,6 +291,63 @@ inline void for_each_row_block(int64_t rows, int64_t d, int n_buffers, const Bod
     for (int64_t q = q0; q < q1; ++q) {
       L.r = q;
       body(L, scratch.data());
+    }
+  });
+}
+
+// for_each_row_block, but the body gets a group of up to kGroup consecutive blocks (tiles of W
+// rows, or rows) at once, body(Ls, scratch, count) with Ls[k] and scratch[k] (n_buffers buffers,
+// L.buf(scratch[k], i)) for k < count, and tiles for d < row_mode_min_d. A body that runs each
+// of its steps over the whole group puts independent dependency chains next to each other, so
+// the CPU overlaps them (a block's chain of reductions and transcendentals is latency-bound for
+// short rows). A group's scratch is kept within kGroupBytes (fewer blocks for long rows).
+constexpr int kGroup = 4;
+constexpr int64_t kGroupBytes = 32768;
+
+template <typename T, typename Body>
+inline void for_each_row_group(int64_t rows, int64_t d, int n_buffers, int64_t row_mode_min_d,
+                               const Body& body) {
+  constexpr int W = lanes<T>();
+  if (rows == 0) return;
+  const bool tiles = d < row_mode_min_d;
+  const int64_t n_units = tiles ? (rows + W - 1) / W : rows;
+  const int64_t unit_elems =  // one block's scratch
+      static_cast<int64_t>(n_buffers) * (tiles ? std::max<int64_t>(d, 1) : (d + W - 1) / W) * W;
+  const int group = static_cast<int>(std::clamp<int64_t>(
+      kGroupBytes / (unit_elems * static_cast<int64_t>(sizeof(T))), 1, kGroup));
+  const int64_t n_groups = (n_units + group - 1) / group;
+  const int64_t grain = std::max<int64_t>(
+      1, 32768 / (group * (tiles ? W * std::max<int64_t>(d, 1) : d)));
+  at::parallel_for(0, n_groups, grain, [&](int64_t g0, int64_t g1) {
+    std::vector<T> scratch(static_cast<size_t>(group * unit_elems));
+    std::array<T*, kGroup> sc{};
+    for (int k = 0; k < group; ++k) sc[k] = scratch.data() + k * unit_elems;
+    if (tiles) {
+      std::array<TileLayout<T>, kGroup> Ls{};
+      std::vector<int32_t> store_index;
+#if defined(CPU_CAPABILITY_AVX512)
+      store_index = tile_store_index<T>(d);
+#endif
+      for (auto& L : Ls) {
+        L.d = d;
+        if (!store_index.empty()) L.store_index = store_index.data();
+      }
+      for (int64_t g = g0; g < g1; ++g) {
+        int count = 0;
+        for (int64_t t = g * group; t < std::min(n_units, (g + 1) * group); ++t, ++count) {
+          Ls[count].r0 = t * W;
+          Ls[count].nr = static_cast<int>(std::min<int64_t>(W, rows - t * W));
+        }
+        body(Ls.data(), sc.data(), count);
+      }
+    } else {
+      std::vector<RowLayout<T>> Ls(kGroup, RowLayout<T>(d));
+      for (int64_t g = g0; g < g1; ++g) {
+        int count = 0;
+        for (int64_t q = g * group; q < std::min(n_units, (g + 1) * group); ++q, ++count)
+          Ls[count].r = q;
+        body(Ls.data(), sc.data(), count);
+      }
     }
   });
 }

@@ -71,29 +71,40 @@ std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
     T *AL = alpha_out.data_ptr<T>(), *GA = gap_out.data_ptr<T>();
     const V log_n(static_cast<T>(std::log(static_cast<double>(n)))), zero(0), one(1);
     const V inv_n(T(1) / T(n)), cap(static_cast<T>(alpha_cap));
-    for_each_row_block<T>(rows, n, 2, [&](auto& L, T* scratch) {
-      T* z = L.buf(scratch, 0);  // logits, then log p
-      T* e = L.buf(scratch, 1);  // exp(z - max), then out
-      L.load(Z, z);
-      const auto [mx, log_se, inv_se, h] = softmax_row<true>(L, z, e);
-      const V b = per_row ? L.row(B) : b_all;
-      const V on = h < b;
-      const V gap = select(on, log_n - h, one);
-      V alpha = at::vec::clamp((log_n - b) / gap, zero, cap);
-      alpha = select(on, alpha, one);
-      if (on.zero_mask() == (1 << lanes<T>()) - 1) {  // no row of the block active: out = log p
-        for (int64_t j = 0; j < L.cols(); ++j) L.set_col(z, j, (L.col(z, j) - mx) - log_se);
-        L.store(z, O);
-      } else {
-        const V a_inv_se = alpha * inv_se, rest = (one - alpha) * inv_n;
-        for (int64_t j = 0; j < L.cols(); ++j) {
-          const V mix = at::vec::fmadd(a_inv_se, L.col(e, j), rest);
-          L.set_col(e, j, select(on, fast_log(mix), (L.col(z, j) - mx) - log_se));
-        }
-        L.store(e, O);
+    // each step over a group of blocks, so that their per-row chains (reductions, log, divisions)
+    // overlap
+    for_each_row_group<T>(rows, n, 2, kRowModeMinD<T>, [&](auto* Ls, T* const* scratch, int count) {
+      std::array<std::array<V, 4>, kGroup> row;  // max, log sum e, 1 / sum e, H
+      for (int k = 0; k < count; ++k) {
+        T* z = Ls[k].buf(scratch[k], 0);  // logits
+        T* e = Ls[k].buf(scratch[k], 1);  // exp(z - max), then out
+        Ls[k].load(Z, z);
+        row[k] = softmax_row<true>(Ls[k], z, e);
       }
-      L.put_row(alpha, AL);
-      L.put_row(select(on, gap, zero), GA);  // gap 0 marks an inactive row
+      for (int k = 0; k < count; ++k) {
+        auto& L = Ls[k];
+        T* z = L.buf(scratch[k], 0);
+        T* e = L.buf(scratch[k], 1);
+        const auto [mx, log_se, inv_se, h] = row[k];
+        const V b = per_row ? L.row(B) : b_all;
+        const V on = h < b;
+        const V gap = select(on, log_n - h, one);
+        V alpha = at::vec::clamp((log_n - b) / gap, zero, cap);
+        alpha = select(on, alpha, one);
+        if (on.zero_mask() == (1 << lanes<T>()) - 1) {  // no row of the block active: log p
+          for (int64_t j = 0; j < L.cols(); ++j) L.set_col(z, j, (L.col(z, j) - mx) - log_se);
+          L.store(z, O);
+        } else {
+          const V a_inv_se = alpha * inv_se, rest = (one - alpha) * inv_n;
+          for (int64_t j = 0; j < L.cols(); ++j) {
+            const V mix = at::vec::fmadd(a_inv_se, L.col(e, j), rest);
+            L.set_col(e, j, select(on, fast_log(mix), (L.col(z, j) - mx) - log_se));
+          }
+          L.store(e, O);
+        }
+        L.put_row(alpha, AL);
+        L.put_row(select(on, gap, zero), GA);  // gap 0 marks an inactive row
+      }
     });
   });
   return {out, alpha_out, gap_out};
@@ -111,45 +122,59 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
     const T *AL = alpha.data_ptr<T>(), *GA = gap.data_ptr<T>();
     T* DZ = g_logits.data_ptr<T>();
     const V zero(0), one(1), inv_n(T(1) / T(n));
-    for_each_row_block<T>(rows, n, 3, [&](auto& L, T* scratch) {
-      T *g = L.buf(scratch, 0), *z = L.buf(scratch, 1), *e = L.buf(scratch, 2);
-      L.load(G, g);
-      L.load(Z, z);
-      const auto row = softmax_row<false>(L, z, e);
-      const V mx = row[0], log_se = row[1], inv_se = row[2];
-      const V a = L.row(AL), gp = L.row(GA);
-      const V on = gp > zero;
-      const bool none_on = on.zero_mask() == (1 << lanes<T>()) - 1;
-      const V rest = (one - a) * inv_n;
-      V sum_g = zero, sum_gs = zero;
-      for (int64_t j = 0; j < L.cols(); ++j) {
-        const V gj = L.col(g, j);
-        const V p = L.col(e, j) * inv_se;
-        L.set_col(e, j, p);  // e now holds p
-        V gs = gj;
-        if (!none_on) {
-          const V ap = a * p;
-          gs = select(on, gj * (ap / (ap + rest)), gj);
+    for_each_row_group<T>(rows, n, 3, kRowModeMinD<T>, [&](auto* Ls, T* const* scratch, int count) {
+      std::array<std::array<V, 4>, kGroup> row;  // max, log sum e, 1 / sum e
+      for (int k = 0; k < count; ++k) {
+        auto& L = Ls[k];
+        T *g = L.buf(scratch[k], 0), *z = L.buf(scratch[k], 1), *e = L.buf(scratch[k], 2);
+        L.load(G, g);
+        L.load(Z, z);
+        row[k] = softmax_row<false>(L, z, e);
+      }
+      std::array<V, kGroup> d_h;
+      for (int k = 0; k < count; ++k) {
+        auto& L = Ls[k];
+        T *g = L.buf(scratch[k], 0), *e = L.buf(scratch[k], 2);
+        const V inv_se = row[k][2];
+        const V a = L.row(AL), gp = L.row(GA);
+        const V on = gp > zero;
+        const bool none_on = on.zero_mask() == (1 << lanes<T>()) - 1;
+        const V rest = (one - a) * inv_n;
+        V sum_g = zero, sum_gs = zero;
+        for (int64_t j = 0; j < L.cols(); ++j) {
+          const V gj = L.col(g, j);
+          const V p = L.col(e, j) * inv_se;
+          L.set_col(e, j, p);  // e now holds p
+          V gs = gj;
+          if (!none_on) {
+            const V ap = a * p;
+            gs = select(on, gj * (ap / (ap + rest)), gj);
+          }
+          L.set_col(g, j, gs);  // g now holds g s
+          sum_g = sum_g + L.keep(j, gj, T(0));
+          sum_gs = sum_gs + L.keep(j, gs, T(0));
         }
-        L.set_col(g, j, gs);  // g now holds g s
-        sum_g = sum_g + L.keep(j, gj, T(0));
-        sum_gs = sum_gs + L.keep(j, gs, T(0));
+        sum_g = L.sum(sum_g);
+        sum_gs = L.sum(sum_gs);
+        const V keep = select(on, one - a, one);
+        const V dh = (sum_gs - a * (sum_g - sum_gs) / keep) / select(on, gp, one);
+        d_h[k] = select(on, dh, zero);
       }
-      sum_g = L.sum(sum_g);
-      sum_gs = L.sum(sum_gs);
-      const V keep = select(on, one - a, one);
-      V d_h = (sum_gs - a * (sum_g - sum_gs) / keep) / select(on, gp, one);
-      d_h = select(on, d_h, zero);
-      V sum_d = zero;
-      for (int64_t j = 0; j < L.cols(); ++j) {
-        const V p = L.col(e, j), lp = (L.col(z, j) - mx) - log_se;
-        const V dj = L.col(g, j) - d_h * at::vec::fmadd(p, lp, p);
-        L.set_col(g, j, dj);
-        sum_d = sum_d + L.keep(j, dj, T(0));
+      for (int k = 0; k < count; ++k) {
+        auto& L = Ls[k];
+        T *g = L.buf(scratch[k], 0), *z = L.buf(scratch[k], 1), *e = L.buf(scratch[k], 2);
+        const V mx = row[k][0], log_se = row[k][1];
+        V sum_d = zero;
+        for (int64_t j = 0; j < L.cols(); ++j) {
+          const V p = L.col(e, j), lp = (L.col(z, j) - mx) - log_se;
+          const V dj = L.col(g, j) - d_h[k] * at::vec::fmadd(p, lp, p);
+          L.set_col(g, j, dj);
+          sum_d = sum_d + L.keep(j, dj, T(0));
+        }
+        sum_d = L.sum(sum_d);
+        for (int64_t j = 0; j < L.cols(); ++j) L.set_col(g, j, L.col(g, j) - L.col(e, j) * sum_d);
+        L.store(g, DZ);
       }
-      sum_d = L.sum(sum_d);
-      for (int64_t j = 0; j < L.cols(); ++j) L.set_col(g, j, L.col(g, j) - L.col(e, j) * sum_d);
-      L.store(g, DZ);
     });
   });
   return g_logits;

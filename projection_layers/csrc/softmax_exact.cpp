@@ -20,7 +20,7 @@
 //   dz = d log r - r sum(d log r).
 //
 // Layouts (layout.h): the backward runs in for_each_row_block as the other kernels. The forward
-// runs the same TileLayout / RowLayout bodies through for_each_row_group below, which hands the
+// runs the same TileLayout / RowLayout bodies through for_each_row_group (layout.h), which hands the
 // body up to kGroup blocks at once so that the per-block Newton chains overlap, and keeps tiles
 // up to longer rows (kExactRowModeMinD) since that chain costs a row-mode row ~15 vector
 // transcendentals of broadcast per-row values.
@@ -79,61 +79,12 @@ void check_matrix(const at::Tensor& t, const at::Tensor& like, const char* what)
               what, " must be a contiguous CPU tensor of the logits' dtype");
 }
 
-// The forward's driver: for_each_row_block of layout.h, but the body gets a group of up to
-// kGroup consecutive blocks (tiles of W rows, or rows) at once, body(Ls, scratch, count) with
-// Ls[k] and scratch[k] (n_buffers buffers, L.buf(scratch[k], i)) for k < count. The Newton steps
-// are a serial chain of transcendental functions per block (latency-bound for short rows);
-// interleaving the chains of a group lets the CPU overlap them. A group's scratch is kept
-// within kGroupBytes (fewer blocks per group for long rows, down to one).
-constexpr int kGroup = 4;
-constexpr int64_t kGroupBytes = 32768;
-
 // tiles for rows shorter than this (the forward's per-block chain pays for the transposes up to
 // longer rows than the closed-form kernel's kRowModeMinD; measured: the crossover is where a
 // tile's buffer outgrows ~16 KiB, d = 256 with 512-bit vectors)
 template <typename T>
 constexpr int64_t kExactRowModeMinD =
     std::max<int64_t>(kRowModeMinD<T>, 16384 / (lanes<T>() * static_cast<int64_t>(sizeof(T))));
-
-template <typename T, typename Body>
-inline void for_each_row_group(int64_t rows, int64_t d, int n_buffers, const Body& body) {
-  constexpr int W = lanes<T>();
-  if (rows == 0) return;
-  const bool tiles = d < kExactRowModeMinD<T>;
-  const int64_t n_units = tiles ? (rows + W - 1) / W : rows;
-  const int64_t unit_elems =  // one block's scratch
-      static_cast<int64_t>(n_buffers) * (tiles ? std::max<int64_t>(d, 1) : (d + W - 1) / W) * W;
-  const int group = static_cast<int>(std::clamp<int64_t>(
-      kGroupBytes / (unit_elems * static_cast<int64_t>(sizeof(T))), 1, kGroup));
-  const int64_t n_groups = (n_units + group - 1) / group;
-  const int64_t grain = std::max<int64_t>(
-      1, 32768 / (group * (tiles ? W * std::max<int64_t>(d, 1) : d)));
-  at::parallel_for(0, n_groups, grain, [&](int64_t g0, int64_t g1) {
-    std::vector<T> scratch(static_cast<size_t>(group * unit_elems));
-    std::array<T*, kGroup> sc{};
-    for (int k = 0; k < group; ++k) sc[k] = scratch.data() + k * unit_elems;
-    if (tiles) {
-      std::array<TileLayout<T>, kGroup> Ls{};
-      for (auto& L : Ls) L.d = d;
-      for (int64_t g = g0; g < g1; ++g) {
-        int count = 0;
-        for (int64_t t = g * group; t < std::min(n_units, (g + 1) * group); ++t, ++count) {
-          Ls[count].r0 = t * W;
-          Ls[count].nr = static_cast<int>(std::min<int64_t>(W, rows - t * W));
-        }
-        body(Ls.data(), sc.data(), count);
-      }
-    } else {
-      std::vector<RowLayout<T>> Ls(kGroup, RowLayout<T>(d));
-      for (int64_t g = g0; g < g1; ++g) {
-        int count = 0;
-        for (int64_t q = g * group; q < std::min(n_units, (g + 1) * group); ++q, ++count)
-          Ls[count].r = q;
-        body(Ls.data(), sc.data(), count);
-      }
-    }
-  });
-}
 
 }  // namespace
 
@@ -173,7 +124,7 @@ std::vector<at::Tensor> softmax_exact_forward(const at::Tensor& logits, const at
       V on, lo, hi, v, log_target;
       bool live;  // some row of the block is active
     };
-    for_each_row_group<T>(rows, n, 2, [&](auto* Ls, T* const* scratch, int count) {
+    for_each_row_group<T>(rows, n, 2, kExactRowModeMinD<T>, [&](auto* Ls, T* const* scratch, int count) {
       std::array<Solve, kGroup> st;
       for (int k = 0; k < count; ++k) {  // log_softmax, entropy and the bracket
         auto& L = Ls[k];
