@@ -20,8 +20,8 @@
 //   dz = d log r - r sum(d log r).
 //
 // Layouts (layout.h): the backward runs in for_each_row_block as the other kernels. The forward
-// runs the same TileLayout / RowLayout bodies through for_each_row_group (layout.h), which hands the
-// body up to kGroup blocks at once so that the per-block Newton chains overlap, and keeps tiles
+// runs the same TileLayout / RowLayout bodies through for_each_row_group (layout.h), which
+// hands the body up to kGroup blocks at once so that the per-block Newton chains overlap, and keeps tiles
 // up to longer rows (kExactRowModeMinD) since that chain costs a row-mode row ~15 vector
 // transcendentals of broadcast per-row values.
 #include <ATen/ATen.h>
@@ -124,7 +124,8 @@ std::vector<at::Tensor> softmax_exact_forward(const at::Tensor& logits, const at
       V on, lo, hi, v, log_target;
       bool live;  // some row of the block is active
     };
-    for_each_row_group<T>(rows, n, 2, kExactRowModeMinD<T>, [&](auto* Ls, T* const* scratch, int count) {
+    const int64_t row_mode = kExactRowModeMinD<T>;
+    for_each_row_group<T>(rows, n, 2, row_mode, [&](auto* Ls, T* const* scratch, int count) {
       std::array<Solve, kGroup> st;
       for (int k = 0; k < count; ++k) {  // log_softmax, entropy and the bracket
         auto& L = Ls[k];

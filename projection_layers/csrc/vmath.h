@@ -32,12 +32,14 @@ inline at::vec::Vectorized<T> fast_exp(const at::vec::Vectorized<T>& x) {
   V n, xc, r;
   if constexpr (kFloat) {
     xc = _mm512_min_ps(_mm512_max_ps(x, lo), hi);
-    n = _mm512_roundscale_ps(xc * V(T(1.4426950408889634)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    n = _mm512_roundscale_ps(xc * V(T(1.4426950408889634)),
+                             _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     r = fmadd(n, V(T(-6.93145752e-1)), xc);  // ln 2 = 6.93145752e-1 + 1.42860677e-6
     r = fmadd(n, V(T(-1.42860677e-6)), r);
   } else {
     xc = _mm512_min_pd(_mm512_max_pd(x, lo), hi);
-    n = _mm512_roundscale_pd(xc * V(T(1.4426950408889634)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    n = _mm512_roundscale_pd(xc * V(T(1.4426950408889634)),
+                             _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     r = fmadd(n, V(T(-6.93147180369123816490e-01)), xc);
     r = fmadd(n, V(T(-1.90821492927058770002e-10)), r);
   }
@@ -108,12 +110,14 @@ inline at::vec::Vectorized<T> fast_log(const at::vec::Vectorized<T>& x) {
     r = w * fmadd(w, V(T(0.24279078841)), V(T(0.40000972152))) +
         z * fmadd(w, V(T(0.28498786688)), V(T(0.66666662693)));
   } else {  // fdlibm e_log.c
-    const V t1 = w * fmadd(w, fmadd(w, V(1.531383769920937332e-01), V(2.222219843214978396e-01)),
-                           V(3.999999999940941908e-01));
-    const V t2 = z * fmadd(w,
-                           fmadd(w, fmadd(w, V(1.479819860511658591e-01), V(1.818357216161805012e-01)),
-                                 V(2.857142874366239149e-01)),
-                           V(6.666666666666735130e-01));
+    const V t1 =
+        w * fmadd(w, fmadd(w, V(1.531383769920937332e-01), V(2.222219843214978396e-01)),
+                  V(3.999999999940941908e-01));
+    const V t2 =
+        z * fmadd(w,
+                  fmadd(w, fmadd(w, V(1.479819860511658591e-01), V(1.818357216161805012e-01)),
+                        V(2.857142874366239149e-01)),
+                  V(6.666666666666735130e-01));
     r = t1 + t2;
   }
   const V ln2_hi(kFloat ? T(6.9313812256e-01) : T(6.93147180369123816490e-01));
