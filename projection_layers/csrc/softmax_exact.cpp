@@ -21,9 +21,9 @@
 //
 // Layouts (layout.h): the backward runs in for_each_row_block as the other kernels. The forward
 // runs the same TileLayout / RowLayout bodies through for_each_row_group (layout.h), which
-// hands the body up to kGroup blocks at once so that the per-block Newton chains overlap, and keeps tiles
-// up to longer rows (kExactRowModeMinD) since that chain costs a row-mode row ~15 vector
-// transcendentals of broadcast per-row values.
+// hands the body up to kGroup blocks at once so that the per-block Newton chains overlap, and
+// keeps tiles up to longer rows (kExactRowModeMinD) since that chain costs a row-mode row ~15
+// vector transcendentals of broadcast per-row values.
 #include <ATen/ATen.h>
 
 #include <array>
