@@ -243,7 +243,7 @@ def entropy_projection_diag_fast(
         std = kernels.entropy_diag_node(flat, rows, bound_f, offset, equality)
     else:  # no graph to record: the kernel alone
         std = kernels.entropy_diag_forward(flat.contiguous(), rows, bound_f, offset, equality)[0]
-    return std.reshape(*batch, d)
+    return std if flat is lam else std.reshape(*batch, d)
 
 
 def _kl_diag_kernel(kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy):
