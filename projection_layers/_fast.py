@@ -100,20 +100,20 @@ class _SoftmaxProjectionKernel(torch.autograd.Function):
     def forward(ctx, logits, beta_rows, beta, kernels: ModuleType, reference: Callable):
         rows = _no_rows(logits.dtype) if beta_rows is None else beta_rows
         logits = logits.contiguous()
-        out, alpha, gap = kernels.softmax_projection_forward(
+        out, stats = kernels.softmax_projection_forward(
             logits, rows, beta, mixture_alpha_cap(logits.dtype)
         )
         ctx.kernels, ctx.reference, ctx.beta = kernels, reference, beta
-        ctx.save_for_backward(logits, beta_rows, alpha, gap)
+        ctx.save_for_backward(logits, beta_rows, stats)
         return out
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        logits, beta_rows, alpha, gap = ctx.saved_tensors
+        logits, beta_rows, stats = ctx.saved_tensors
         if torch.is_grad_enabled():  # create_graph: differentiate the reference graph
             beta = ctx.beta if beta_rows is None else beta_rows
             return _second_order(ctx.reference, logits, grad, beta), None, None, None, None
-        g = ctx.kernels.softmax_projection_backward(grad.contiguous(), logits, alpha, gap)
+        g = ctx.kernels.softmax_projection_backward(grad.contiguous(), logits, stats)
         return g, None, None, None, None
 
 

@@ -8,8 +8,7 @@ at::Tensor entropy_diag_backward(const at::Tensor&, const at::Tensor&, const at:
 at::Tensor entropy_diag_node(const at::Tensor&, const at::Tensor&, double, double, bool);
 std::vector<at::Tensor> softmax_projection_forward(const at::Tensor&, const at::Tensor&, double,
                                                    double);
-at::Tensor softmax_projection_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                       const at::Tensor&);
+at::Tensor softmax_projection_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&);
 std::vector<at::Tensor> kl_diag_forward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                         const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                         double, const at::Tensor&, double, bool);
@@ -36,9 +35,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("entropy_diag_node", &entropy_diag_node,
         "the std of entropy_diag_forward as a C++ autograd node (exact double backward)");
   m.def("softmax_projection_forward", &softmax_projection_forward,
-        "Sec. 6: (logits, beta rows or empty, beta, alpha cap) -> (out, alpha, gap)");
+        "Sec. 6: (logits, beta rows or empty, beta, alpha cap) -> (out, stats [4, rows]: alpha, "
+        "gap, max, log sum exp)");
   m.def("softmax_projection_backward", &softmax_projection_backward,
-        "(grad out, logits, alpha, gap) -> gradient w.r.t. the logits");
+        "(grad out, logits, stats) -> gradient w.r.t. the logits");
   m.def("softmax_min_entropy", &softmax_min_entropy, "min over rows of H(softmax(logits))");
   m.def("softmax_projected_logits", &softmax_projected_logits,
         "(logits, beta, alpha cap) -> logits itself if H >= beta in every row, else Sec. 6's out");

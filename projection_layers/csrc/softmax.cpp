@@ -51,15 +51,15 @@ inline std::array<Vectorized<T>, 4> softmax_row(const Layout& L, const T* z, T* 
 }
 }  // namespace
 
-// beta: one bound per row, or empty to use beta_scalar for every row. Returns (out, alpha, gap);
-// the backward recomputes p from the logits (cheaper than a second [rows, n] output).
+// beta: one bound per row, or empty to use beta_scalar for every row. Returns (out, stats) with
+// stats [4, rows] = (alpha, gap (0 on inactive rows), max z, log sum exp(z - max)): the backward
+// recomputes p = exp(z - max - log sum) from the logits (cheaper than a second [rows, n] output).
 std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
                                                    const at::Tensor& beta, double beta_scalar,
                                                    double alpha_cap) {
   const int64_t rows = logits.size(0), n = logits.size(1);
   auto out = at::empty_like(logits);
-  auto alpha_out = at::empty({rows}, logits.options());
-  auto gap_out = at::empty({rows}, logits.options());
+  auto stats = at::empty({4, rows}, logits.options());
   AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "softmax_projection_forward", [&] {
     using T = scalar_t;
     using V = Vectorized<T>;
@@ -68,7 +68,8 @@ std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
     const T* B = per_row ? beta.data_ptr<T>() : nullptr;
     const V b_all(static_cast<T>(beta_scalar));
     T* O = out.data_ptr<T>();
-    T *AL = alpha_out.data_ptr<T>(), *GA = gap_out.data_ptr<T>();
+    T* AL = stats.data_ptr<T>();
+    T *GA = AL + rows, *MX = AL + 2 * rows, *LS = AL + 3 * rows;
     const V log_n(static_cast<T>(std::log(static_cast<double>(n)))), zero(0), one(1);
     const V inv_n(T(1) / T(n)), cap(static_cast<T>(alpha_cap));
     // each step over a group of blocks, so that their per-row chains (reductions, log, divisions)
@@ -104,38 +105,36 @@ std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
         }
         L.put_row(alpha, AL);
         L.put_row(select(on, gap, zero), GA);  // gap 0 marks an inactive row
+        L.put_row(mx, MX);
+        L.put_row(log_se, LS);
       }
     });
   });
-  return {out, alpha_out, gap_out};
+  return {out, stats};
 }
 
-// s = alpha p / pi with pi = alpha p + (1 - alpha) / n (the forward's mixture; 1 where inactive)
+// s = alpha p / pi with pi = alpha p + (1 - alpha) / n (the forward's mixture; 1 where inactive);
+// stats: the forward's. p = exp(log p) with log p = (z - max) - log sum, as the forward's up to
+// rounding (the forward's p is e / sum e).
 at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor& logits,
-                                       const at::Tensor& alpha, const at::Tensor& gap) {
+                                       const at::Tensor& stats) {
   const int64_t rows = logits.size(0), n = logits.size(1);
   auto g_logits = at::empty_like(logits);
   AT_DISPATCH_FLOATING_TYPES(logits.scalar_type(), "softmax_projection_backward", [&] {
     using T = scalar_t;
     using V = Vectorized<T>;
-    const T *G = grad.data_ptr<T>(), *Z = logits.data_ptr<T>();
-    const T *AL = alpha.data_ptr<T>(), *GA = gap.data_ptr<T>();
+    const T *G = grad.data_ptr<T>(), *Z = logits.data_ptr<T>(), *AL = stats.data_ptr<T>();
+    const T *GA = AL + rows, *MX = AL + 2 * rows, *LS = AL + 3 * rows;
     T* DZ = g_logits.data_ptr<T>();
     const V zero(0), one(1), inv_n(T(1) / T(n));
     for_each_row_group<T>(rows, n, 3, kRowModeMinD<T>, [&](auto* Ls, T* const* scratch, int count) {
-      std::array<std::array<V, 4>, kGroup> row;  // max, log sum e, 1 / sum e
+      std::array<V, kGroup> d_h;
       for (int k = 0; k < count; ++k) {
         auto& L = Ls[k];
         T *g = L.buf(scratch[k], 0), *z = L.buf(scratch[k], 1), *e = L.buf(scratch[k], 2);
         L.load(G, g);
         L.load(Z, z);
-        row[k] = softmax_row<false>(L, z, e);
-      }
-      std::array<V, kGroup> d_h;
-      for (int k = 0; k < count; ++k) {
-        auto& L = Ls[k];
-        T *g = L.buf(scratch[k], 0), *e = L.buf(scratch[k], 2);
-        const V inv_se = row[k][2];
+        const V shift = L.row(MX) + L.row(LS);
         const V a = L.row(AL), gp = L.row(GA);
         const V on = gp > zero;
         const bool none_on = on.zero_mask() == (1 << lanes<T>()) - 1;
@@ -143,8 +142,10 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
         V sum_g = zero, sum_gs = zero;
         for (int64_t j = 0; j < L.cols(); ++j) {
           const V gj = L.col(g, j);
-          const V p = L.col(e, j) * inv_se;
-          L.set_col(e, j, p);  // e now holds p
+          const V lp = L.col(z, j) - shift;
+          const V p = fast_exp(lp);
+          L.set_col(z, j, lp);  // z now holds log p
+          L.set_col(e, j, p);
           V gs = gj;
           if (!none_on) {
             const V ap = a * p;
@@ -163,11 +164,10 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
       for (int k = 0; k < count; ++k) {
         auto& L = Ls[k];
         T *g = L.buf(scratch[k], 0), *z = L.buf(scratch[k], 1), *e = L.buf(scratch[k], 2);
-        const V mx = row[k][0], log_se = row[k][1];
         V sum_d = zero;
         for (int64_t j = 0; j < L.cols(); ++j) {
-          const V p = L.col(e, j), lp = (L.col(z, j) - mx) - log_se;
-          const V dj = L.col(g, j) - d_h[k] * at::vec::fmadd(p, lp, p);
+          const V p = L.col(e, j);
+          const V dj = L.col(g, j) - d_h[k] * at::vec::fmadd(p, L.col(z, j), p);
           L.set_col(g, j, dj);
           sum_d = sum_d + L.keep(j, dj, T(0));
         }
