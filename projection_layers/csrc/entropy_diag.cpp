@@ -33,8 +33,13 @@ std::vector<at::Tensor> entropy_diag_forward(const at::Tensor& lam, const at::Te
       V shift = (c - L.sum(sum)) * inv_d;
       const V on = equality ? all_true<T>() : (shift > zero);
       shift = select(on, shift, zero);
-      for (int64_t j = 0; j < L.cols(); ++j) L.set_col(x, j, fast_exp(L.col(x, j) + shift));
-      L.store(x, S);
+      if (L.natural()) {  // the exp on the tensor's own layout: no transpose back
+        for (int64_t k = 0; k < d; ++k)
+          fast_exp(V::loadu(L.natural_ptr(Lam, k)) + L.spread(shift, k)).store(L.natural_ptr(S, k));
+      } else {
+        for (int64_t j = 0; j < L.cols(); ++j) L.set_col(x, j, fast_exp(L.col(x, j) + shift));
+        L.store(x, S);
+      }
       L.put_row(select(on, one, zero), A);
     });
   });
@@ -53,9 +58,20 @@ at::Tensor entropy_diag_backward(const at::Tensor& grad, const at::Tensor& std_o
     const T* A = active.data_ptr<T>();
     T* O = g_lam.data_ptr<T>();
     const V inv_d(T(1) / T(d));
+    constexpr int64_t W = lanes<T>();
     for_each_row_block<T>(rows, d, 2, [&](auto& L, T* scratch) {
       T* g = L.buf(scratch, 0);
       T* s = L.buf(scratch, 1);
+      if (L.natural()) {  // v on the tensor's layout, its row sums by gathers from scratch
+        for (int64_t k = 0; k < d; ++k)
+          (V::loadu(L.natural_ptr(G, k)) * V::loadu(L.natural_ptr(S, k))).store(g + k * W);
+        V sum(0);
+        for (int64_t j = 0; j < d; ++j) sum = sum + L.gather_col(g, j);
+        const V mean = sum * inv_d * L.row(A);
+        for (int64_t k = 0; k < d; ++k)
+          (V::loadu(g + k * W) - L.spread(mean, k)).store(L.natural_ptr(O, k));
+        return;
+      }
       L.load(G, g);
       L.load(S, s);
       V sum(0);

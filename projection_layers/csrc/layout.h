@@ -76,6 +76,33 @@ struct TileLayout {
   // store_index[e] (column-major); store() then gathers from scratch (L1) and writes whole
   // vectors, which costs less than scattering into the tensor. Null: scatter.
   const int32_t* store_index = nullptr;
+  // AVX-512, full tiles: lane l of the tile's k-th whole vector (row-major) lies in row
+  // (k W + l) / d; spread() puts per-row values there, so that elementwise steps can run on the
+  // tensor's own layout (no transposes). Null: natural() is false.
+  const at::vec::int_same_size_t<T>* spread_index = nullptr;
+
+  bool natural() const { return spread_index != nullptr && nr == W; }
+  // elements [k W, k W + W) of the tile in X (row-major)
+  const T* natural_ptr(const T* X, int64_t k) const { return X + r0 * d + k * W; }
+  T* natural_ptr(T* X, int64_t k) const { return X + r0 * d + k * W; }
+  V spread(const V& per_row, int64_t k) const {
+#if defined(CPU_CAPABILITY_AVX512)
+    const __m512i index = _mm512_loadu_si512(spread_index + k * W);
+    if constexpr (sizeof(T) == 4) {
+      return _mm512_permutexvar_ps(index, per_row);
+    } else {
+      return _mm512_permutexvar_pd(index, per_row);
+    }
+#else
+    return per_row;  // unreachable: natural() is false
+#endif
+  }
+  // the tile's column j from W row-major rows of d at b (a gather; b may be scratch)
+  V gather_col(const T* b, int64_t j) const {
+    using I = at::vec::int_same_size_t<T>;
+    const auto index = Vectorized<I>::arange(0, static_cast<I>(d));
+    return at::vec::gather<sizeof(T)>(b + j, index);
+  }
 
   int64_t cols() const { return d; }
   T* buf(T* scratch, int k) const { return scratch + k * d * W; }
@@ -224,6 +251,11 @@ struct RowLayout {
 #endif
   }
   V row(const T* x) const { return V(x[r]); }
+  bool natural() const { return false; }  // see TileLayout
+  const T* natural_ptr(const T* X, int64_t) const { return X; }
+  T* natural_ptr(T* X, int64_t) const { return X; }
+  V spread(const V& v, int64_t) const { return v; }
+  V gather_col(const T* b, int64_t) const { return V::loadu(b); }
   void put_row(const V& v, T* x) const {
     alignas(64) T tmp[W];
     v.store(tmp);
@@ -259,6 +291,15 @@ inline std::vector<int32_t> tile_store_index(int64_t d) {
   return index;
 }
 
+// TileLayout::spread_index for rows of d: entry k W + l is (k W + l) / d
+template <typename T>
+inline std::vector<at::vec::int_same_size_t<T>> tile_spread_index(int64_t d) {
+  constexpr int W = lanes<T>();
+  std::vector<at::vec::int_same_size_t<T>> index(static_cast<size_t>(d * W));
+  for (int64_t e = 0; e < d * W; ++e) index[e] = static_cast<at::vec::int_same_size_t<T>>(e / d);
+  return index;
+}
+
 // Runs body(L, scratch) over all rows of a [rows, d] problem in the layout chosen by d, in
 // parallel chunks; scratch holds n_buffers buffers (L.buf(scratch, k)) for the calling thread.
 template <typename T, typename Body>
@@ -274,7 +315,9 @@ inline void for_each_row_block(int64_t rows, int64_t d, int n_buffers, const Bod
       L.d = d;
 #if defined(CPU_CAPABILITY_AVX512)
       const std::vector<int32_t> store_index = tile_store_index<T>(d);
+      const auto spread_index = tile_spread_index<T>(d);
       L.store_index = store_index.data();
+      if (d > 1) L.spread_index = spread_index.data();
 #endif
       for (int64_t t = t0; t < t1; ++t) {
         L.r0 = t * W;
