@@ -5,6 +5,7 @@
 // against the reference projection_layers/kl.py.
 #include <ATen/ATen.h>
 
+#include <array>
 #include <cmath>
 #include <limits>
 
@@ -177,7 +178,81 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
     const T *EX = big_e.data_ptr<T>(), *SV = saved.data_ptr<T>();
     T *OM = grad_mean.data_ptr<T>(), *OL = grad_lam.data_ptr<T>();
     const V zero(0), one(1), half(0.5), two(2), dd(static_cast<T>(d)), inv_d(T(1) / T(d));
+    constexpr int64_t W = lanes<T>();
+    // B1 for one vector of elements: (delta, E (1 on inactive rows), y, p, q); x = E - 1: its
+    // rounding error, an ulp of max(E, 1), is one of q's size only where E ~ 1, and there v ~ 1
+    const auto b1 = [&](const V& mu_j, const V& qm_j, const V& qs_j, const V& e_j, const V& gs_j,
+                        const V& ns_j, const V& on, const V& eta) {
+      const V big_e = select(on, e_j, one);
+      const V x = big_e - one;
+      const V y = gs_j * ns_j;
+      const V u = qs_j / ns_j;
+      const V v = select(on, u * u, one);
+      return std::array<V, 5>{mu_j - qm_j, big_e, y, select(on, (eta * big_e) * v, one),
+                              (eta * x) * v};
+    };
     for_each_row_block<T>(rows, d, 7, [&](auto& L, T* scratch) {
+      const V on = L.row(SV) > zero, s = L.row(SV + rows), eta = L.row(SV + 2 * rows);
+      const V r = L.row(SV + 3 * rows), c_den = L.row(SV + 4 * rows);
+      const V c_num = L.row(SV + 5 * rows), c_mu = L.row(SV + 6 * rows);
+      const V eta1 = L.row(SV + 7 * rows);
+      // B3: (m_bar, r_bar, t1_bar, shift) from the sums of B2
+      const auto b3 = [&](const V& r_mu, const V& r_q, const V& r_p, const V& sum_q,
+                          const V& sum_p) {
+        const V t1_bar = c_mu * r_mu;
+        const V zeta = half * (r_q + t1_bar * sum_q) - (eta * r) * t1_bar;
+        const V den_bar = zero - zeta * c_den;
+        const V e_bar = entropy ? zero - zeta * c_num : den_bar;
+        const V m_bar = den_bar - t1_bar * (eta1 * eta1);
+        const V r_bar = den_bar - eta * t1_bar;
+        V shift = e_bar;
+        if (entropy) {
+          const V sum_rho_bar = r_p + t1_bar * sum_p + r_bar * (dd + two * r);
+          shift = select(s > zero, sum_rho_bar * inv_d, e_bar);
+        }
+        return std::array<V, 4>{m_bar, r_bar, t1_bar, shift};
+      };
+      if (L.natural()) {
+        // tiles (AVX-512): B1 and B4 on the tensor's own layout, per-row values spread to it;
+        // B2's row sums by gathers from scratch, in the same order as the transposed path
+        T *t_mu = L.buf(scratch, 0), *t_q = L.buf(scratch, 1), *t_p = L.buf(scratch, 2);
+        T *qq = L.buf(scratch, 3), *pp = L.buf(scratch, 4), *yy = L.buf(scratch, 5);
+        for (int64_t k = 0; k < d; ++k) {
+          const auto [dj, big_e, y, p, q] =
+              b1(V::loadu(L.natural_ptr(MU, k)), V::loadu(L.natural_ptr(QM, k)),
+                 V::loadu(L.natural_ptr(QS, k)), V::loadu(L.natural_ptr(EX, k)),
+                 V::loadu(L.natural_ptr(GS, k)), V::loadu(L.natural_ptr(NS, k)),
+                 L.spread(on, k), L.spread(eta, k));
+          (V::loadu(L.natural_ptr(GM, k)) * dj).store(t_mu + k * W);
+          (y * q).store(t_q + k * W);
+          (y * p).store(t_p + k * W);
+          q.store(qq + k * W);
+          p.store(pp + k * W);
+          y.store(yy + k * W);
+        }
+        V r_mu = zero, r_q = zero, r_p = zero, sum_q = zero, sum_p = zero;
+        for (int64_t j = 0; j < d; ++j) {
+          r_mu = r_mu + L.gather_col(t_mu, j);
+          r_q = r_q + L.gather_col(t_q, j);
+          r_p = r_p + L.gather_col(t_p, j);
+          sum_q = sum_q + L.gather_col(qq, j);
+          sum_p = sum_p + L.gather_col(pp, j);
+        }
+        const auto [m_bar, r_bar, t1_bar, shift] = b3(r_mu, r_q, r_p, sum_q, sum_p);
+        for (int64_t k = 0; k < d; ++k) {  // B4
+          const V on_k = L.spread(on, k);
+          const V big_e = select(on_k, V::loadu(L.natural_ptr(EX, k)), one);
+          const V rho_bar = V::loadu(pp + k * W) * (V::loadu(yy + k * W) + L.spread(t1_bar, k)) +
+                            L.spread(r_bar, k) * big_e;
+          (rho_bar - L.spread(shift, k)).store(L.natural_ptr(OL, k));
+          const V qs_k = V::loadu(L.natural_ptr(QS, k));
+          const V dj = V::loadu(L.natural_ptr(MU, k)) - V::loadu(L.natural_ptr(QM, k));
+          (L.spread(eta1, k) * V::loadu(L.natural_ptr(GM, k)) +
+           L.spread(m_bar, k) * ((dj / qs_k) / qs_k))
+              .store(L.natural_ptr(OM, k));
+        }
+        return;
+      }
       T *gm = L.buf(scratch, 0), *gs = L.buf(scratch, 1), *mu = L.buf(scratch, 2);
       T *ex = L.buf(scratch, 3), *qm = L.buf(scratch, 4), *qs = L.buf(scratch, 5);
       T* ns = L.buf(scratch, 6);
@@ -188,24 +263,11 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
       L.load(QM, qm);
       L.load(QS, qs, T(1));
       L.load(NS, ns, T(1));
-      const V on = L.row(SV) > zero, s = L.row(SV + rows), eta = L.row(SV + 2 * rows);
-      const V r = L.row(SV + 3 * rows), c_den = L.row(SV + 4 * rows);
-      const V c_num = L.row(SV + 5 * rows), c_mu = L.row(SV + 6 * rows);
-      const V eta1 = L.row(SV + 7 * rows);
-      // B1, B2 (x = E - 1: its rounding error, an ulp of max(E, 1), is one of q's size only
-      // where E ~ 1, and there v ~ 1)
+      // B1, B2
       V r_mu = zero, r_q = zero, r_p = zero, sum_q = zero, sum_p = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
-        const V dj = L.col(mu, j) - L.col(qm, j);
-        const V qsj = L.col(qs, j);
-        const V big_e = select(on, L.col(ex, j), one);
-        const V x = big_e - one;
-        const V nsj = L.col(ns, j);
-        const V y = L.col(gs, j) * nsj;
-        const V u = qsj / nsj;
-        const V v = select(on, u * u, one);
-        const V p = select(on, (eta * big_e) * v, one);
-        const V q = (eta * x) * v;
+        const auto [dj, big_e, y, p, q] = b1(L.col(mu, j), L.col(qm, j), L.col(qs, j),
+                                             L.col(ex, j), L.col(gs, j), L.col(ns, j), on, eta);
         r_mu = r_mu + L.keep(j, L.col(gm, j) * dj, T(0));
         r_q = r_q + L.keep(j, y * q, T(0));
         r_p = r_p + L.keep(j, y * p, T(0));
@@ -216,23 +278,8 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
         L.set_col(gs, j, y);      // g_std now holds y
         L.set_col(ns, j, p);      // new_std now holds p
       }
-      r_mu = L.sum(r_mu);
-      r_q = L.sum(r_q);
-      r_p = L.sum(r_p);
-      sum_q = L.sum(sum_q);
-      sum_p = L.sum(sum_p);
-      // B3
-      const V t1_bar = c_mu * r_mu;
-      const V zeta = half * (r_q + t1_bar * sum_q) - (eta * r) * t1_bar;
-      const V den_bar = zero - zeta * c_den;
-      const V e_bar = entropy ? zero - zeta * c_num : den_bar;
-      const V m_bar = den_bar - t1_bar * (eta1 * eta1);
-      const V r_bar = den_bar - eta * t1_bar;
-      V shift = e_bar;
-      if (entropy) {
-        const V sum_rho_bar = r_p + t1_bar * sum_p + r_bar * (dd + two * r);
-        shift = select(s > zero, sum_rho_bar * inv_d, e_bar);
-      }
+      const auto [m_bar, r_bar, t1_bar, shift] =
+          b3(L.sum(r_mu), L.sum(r_q), L.sum(r_p), L.sum(sum_q), L.sum(sum_p));
       // B4
       for (int64_t j = 0; j < L.cols(); ++j) {
         const V rho_bar = L.col(ns, j) * (L.col(gs, j) + t1_bar) + r_bar * L.col(ex, j);
