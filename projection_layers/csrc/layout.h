@@ -15,6 +15,13 @@
 // Bodies load inputs with L.load, compute on L.col / L.set_col, mask reduction terms with
 // L.keep(j, x, fill) (padding lanes of the tail column in row mode; a no-op for tiles), finish
 // reductions with L.sum / L.max, and write results with L.store / L.put_row.
+//
+// With AVX-512 a full tile also offers its natural layout (L.natural()): the tile's W rows are d
+// whole vectors of the tensor (L.natural_ptr(X, k)), L.spread(v, k) puts per-row values at
+// their rows' lanes of vector k (a permute), and L.gather_col(b, j) takes column j of W
+// row-major rows in scratch. Elementwise steps can then run without transposes (gathers and
+// scatters cost several vector operations each here), with row sums gathered from scratch.
+// for_each_row_group hands a body several blocks at once, to overlap their dependency chains.
 #pragma once
 
 #include <ATen/Parallel.h>
