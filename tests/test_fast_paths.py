@@ -3,7 +3,7 @@
 import math
 
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from projection_layers import entropy as entropy_mod
@@ -26,6 +26,9 @@ def _grad(fn, x, g):
     frac=st.floats(-0.2, 1.0),
     dtype=st.sampled_from([torch.float32, torch.float64]),
 )
+# found by CI: alpha within 1e-2 of 1 and logits of ~30, where the backward once took log p as
+# z - (max + log sum exp), whose rounding the 1 / (1 - alpha) in dH amplified
+@example(n=7, seed=0, scale=10.0, frac=0.0078125, dtype=torch.float32)
 def test_softmax_fast_matches_reference(n, seed, scale, frac, dtype):
     gen = torch.Generator().manual_seed(seed)
     z = (torch.randn(3, 5, n, generator=gen, dtype=torch.float64) * scale).to(dtype)

@@ -4,7 +4,7 @@
 //   alpha = clamp((log n - beta) / (log n - H), 0, cap) where active, else 1,
 //   out = log(alpha p + (1 - alpha) / n) where active, else log p.
 // backward (g = dL/d out), with s = alpha p / pi (1 where inactive):
-//   dH = [sum g s - alpha (sum g - sum g s) / (1 - alpha)] / (log n - H) where active, else 0,
+//   dH = [sum g s - alpha sum g (1 - s) / (1 - alpha)] / (log n - H) where active, else 0,
 //   d log p = g s - dH p (log p + 1),  dz = d log p - p sum(d log p).
 #include <ATen/ATen.h>
 
@@ -134,31 +134,34 @@ at::Tensor softmax_projection_backward(const at::Tensor& grad, const at::Tensor&
         T *g = L.buf(scratch[k], 0), *z = L.buf(scratch[k], 1), *e = L.buf(scratch[k], 2);
         L.load(G, g);
         L.load(Z, z);
-        const V shift = L.row(MX) + L.row(LS);
+        const V mx = L.row(MX), log_se = L.row(LS);  // not summed: z - max is exact near max
         const V a = L.row(AL), gp = L.row(GA);
         const V on = gp > zero;
         const bool none_on = on.zero_mask() == (1 << lanes<T>()) - 1;
         const V rest = (one - a) * inv_n;
-        V sum_g = zero, sum_gs = zero;
+        // sum g (1 - s) directly, 1 - s = rest / pi: not sum g - sum g s, whose cancellation
+        // the factor alpha / (1 - alpha) below amplifies where alpha is close to 1
+        V sum_gs = zero, sum_gt = zero;
         for (int64_t j = 0; j < L.cols(); ++j) {
           const V gj = L.col(g, j);
-          const V lp = L.col(z, j) - shift;
+          const V lp = (L.col(z, j) - mx) - log_se;  // as the forward's
           const V p = fast_exp(lp);
           L.set_col(z, j, lp);  // z now holds log p
           L.set_col(e, j, p);
           V gs = gj;
           if (!none_on) {
             const V ap = a * p;
-            gs = select(on, gj * (ap / (ap + rest)), gj);
+            const V inv_pi = one / (ap + rest);
+            gs = select(on, gj * (ap * inv_pi), gj);
+            sum_gt = sum_gt + L.keep(j, select(on, gj * (rest * inv_pi), zero), T(0));
           }
           L.set_col(g, j, gs);  // g now holds g s
-          sum_g = sum_g + L.keep(j, gj, T(0));
           sum_gs = sum_gs + L.keep(j, gs, T(0));
         }
-        sum_g = L.sum(sum_g);
         sum_gs = L.sum(sum_gs);
+        sum_gt = L.sum(sum_gt);
         const V keep = select(on, one - a, one);
-        const V dh = (sum_gs - a * (sum_g - sum_gs) / keep) / select(on, gp, one);
+        const V dh = (sum_gs - a * sum_gt / keep) / select(on, gp, one);
         d_h[k] = select(on, dh, zero);
       }
       for (int k = 0; k < count; ++k) {
