@@ -61,14 +61,20 @@ def set_enabled(value: bool | None) -> None:
 
 
 def build(
-    sources: tuple[str, ...] = SOURCES, name: str = "projection_layers_fused"
+    sources: tuple[str, ...] = SOURCES,
+    name: str = "projection_layers_fused",
+    isa: str | None = None,
 ) -> ModuleType | None:
-    """Compile (or load the cached build of) ``sources`` from ``csrc``; None, with a warning, on
+    """Compile (or load the cached build of) ``sources`` from ``csrc`` for ``isa`` ("AVX512",
+    "AVX2" or "DEFAULT": generic code; None: the one torch uses here); None, with a warning, on
     failure."""
     from torch.utils import cpp_extension
 
-    capability = torch.backends.cpu.get_cpu_capability()
-    isa = capability if capability in _ISA_FLAGS else "DEFAULT"
+    if isa is None:
+        capability = torch.backends.cpu.get_cpu_capability()
+        isa = capability if capability in _ISA_FLAGS else "DEFAULT"
+    elif isa not in (*_ISA_FLAGS, "DEFAULT"):
+        raise ValueError(f"isa must be one of AVX512, AVX2, DEFAULT, got {isa!r}")
     flags = ["-O3", f"-DCPU_CAPABILITY={isa}", f"-DCPU_CAPABILITY_{isa}", *_ISA_FLAGS.get(isa, [])]
     # the ninja wheel puts its binary next to this interpreter's scripts
     scripts = sysconfig.get_path("scripts")

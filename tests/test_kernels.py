@@ -28,6 +28,47 @@ def test_a_failed_build_warns_and_falls_back():
         assert _kernels.build(("no_such_file.cpp",), name="projection_layers_missing") is None
 
 
+def _layer_outputs(d, dtype):
+    """Values and gradients of the soft-max, entropy and entropy+KL layers (the current path)."""
+    (mean, lam, q_mean, q_std), (g_mean, g_std) = _kl_inputs(d, dtype, seed=7)
+    m, lm = mean.clone().requires_grad_(), lam.clone().requires_grad_()
+    eps = torch.linspace(0.02, 0.4, ROWS, dtype=dtype) * d
+    kl = PF.entropy_kl_projection(m, lm, q_mean, q_std, eps, 0.5 * eps)
+    ent = PF.entropy_projection_diag(lm, 0.1 * d)
+    soft = PF.softmax_entropy_projection(3 * lm, 0.5 * math.log(max(d, 2)) if d > 1 else 0.0)
+    outs = [*kl, ent, soft]
+    grads = torch.autograd.grad(outs, (m, lm), [g_mean, g_std, g_std, g_std])
+    return [o.detach() for o in outs] + list(grads)
+
+
+@pytest.mark.parametrize("isa", ["AVX2", "DEFAULT"])
+def test_the_kernels_build_and_agree_for_other_instruction_sets(isa, monkeypatch):
+    # users' CPUs may lack AVX-512 (or be ARM: generic code), and those builds take other code
+    # paths (no natural tile layout, at::vec's exp and log): build each and compare with eager
+    if isa == "AVX2" and torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"):
+        pytest.skip("this CPU has no AVX2")
+    module = _kernels.build(name="projection_layers_isa_check", isa=isa)
+    assert module is not None
+    for d in (1, 6, 17, 64, 65):
+        for dtype in (torch.float32, torch.float64):
+            with monkeypatch.context() as mp:
+                mp.setattr(_kernels, "_load", lambda: module)
+                fused = _layer_outputs(d, dtype)
+            with monkeypatch.context() as mp:
+                mp.setattr(_kernels, "_ENABLED", False)
+                eager = _layer_outputs(d, dtype)
+            for k, e in zip(fused, eager, strict=True):
+                tol = 1e-10 if dtype == torch.float64 else 1e-4
+                torch.testing.assert_close(
+                    k, e, rtol=tol, atol=tol * max(1.0, float(e.abs().max()))
+                )
+
+
+def test_build_rejects_an_unknown_instruction_set():
+    with pytest.raises(ValueError, match="isa must be one of"):
+        _kernels.build(isa="SSE2")
+
+
 def test_kernels_are_skipped_for_other_devices_dtypes_and_when_disabled(monkeypatch):
     assert _kernels.kernels_for(torch.zeros(1, dtype=torch.float16)) is None
     assert _kernels.kernels_for(torch.zeros(1, device="meta")) is None

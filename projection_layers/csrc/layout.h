@@ -252,8 +252,12 @@ struct RowLayout {
 #else
     alignas(64) T x[W];
     acc.store(x);
+    alignas(64) T t[W];
     for (int w = W / 2; w > 0; w /= 2)
-      for (int k = 0; k < w; ++k) x[k] = op(V(x[k]), V(x[k + w])).operator[](0);
+      for (int k = 0; k < w; ++k) {
+        op(V(x[k]), V(x[k + w])).store(t);  // (the generic Vectorized has no operator[])
+        x[k] = t[0];
+      }
     return V(x[0]);
 #endif
   }
