@@ -97,9 +97,10 @@ std::vector<at::Tensor> softmax_projection_forward(const at::Tensor& logits,
           L.store(z, O);
         } else {
           const V a_inv_se = alpha * inv_se, rest = (one - alpha) * inv_n;
+          const bool all_on = on.zero_mask() == 0;  // every active row (a row-mode row always)
           for (int64_t j = 0; j < L.cols(); ++j) {
-            const V mix = at::vec::fmadd(a_inv_se, L.col(e, j), rest);
-            L.set_col(e, j, select(on, fast_log(mix), (L.col(z, j) - mx) - log_se));
+            const V log_mix = fast_log(at::vec::fmadd(a_inv_se, L.col(e, j), rest));
+            L.set_col(e, j, all_on ? log_mix : select(on, log_mix, (L.col(z, j) - mx) - log_se));
           }
           L.store(e, O);
         }
