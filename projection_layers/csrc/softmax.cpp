@@ -22,8 +22,9 @@ namespace {
 // 1 / sum e, H), so that p_j = e_j / sum e and log p_j = (z_j - max) - log sum e (exact for the
 // largest logit). With kEntropy, H = -sum p log p = log sum e - (sum e_j (z_j - max)) / sum e
 // (two non-negative terms, the sum's terms all of one sign; compensated, since the output is
-// sensitive to H where alpha is close to 1), else H = 0. The forward, the backward and
-// softmax_min_entropy all call this, so the backward's p is the forward's bit for bit.
+// sensitive to H where alpha is close to 1), else H = 0. The forward and softmax_min_entropy call
+// this (so the policies' bound test sees the forward's H); the backward takes p = exp(log p) from
+// the saved max and log sum e, the forward's p up to rounding.
 template <bool kEntropy, typename T, typename Layout>
 inline std::array<Vectorized<T>, 4> softmax_row(const Layout& L, const T* z, T* e) {
   using V = Vectorized<T>;
