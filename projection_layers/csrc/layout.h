@@ -298,7 +298,8 @@ template <typename T>
 inline std::vector<int32_t> tile_store_index(int64_t d) {
   constexpr int W = lanes<T>();
   std::vector<int32_t> index(static_cast<size_t>(d * W));
-  for (int64_t e = 0; e < d * W; ++e) index[e] = static_cast<int32_t>((e % d) * W + e / d);
+  for (int64_t r = 0; r < W; ++r)  // e = r d + j (no division: built at every kernel call)
+    for (int64_t j = 0; j < d; ++j) index[r * d + j] = static_cast<int32_t>(j * W + r);
   return index;
 }
 
@@ -307,7 +308,8 @@ template <typename T>
 inline std::vector<at::vec::int_same_size_t<T>> tile_spread_index(int64_t d) {
   constexpr int W = lanes<T>();
   std::vector<at::vec::int_same_size_t<T>> index(static_cast<size_t>(d * W));
-  for (int64_t e = 0; e < d * W; ++e) index[e] = static_cast<at::vec::int_same_size_t<T>>(e / d);
+  for (int64_t r = 0; r < W; ++r)
+    for (int64_t j = 0; j < d; ++j) index[r * d + j] = static_cast<at::vec::int_same_size_t<T>>(r);
   return index;
 }
 
