@@ -223,32 +223,26 @@ def entropy_kl_projection(
     """
     check_eps_beta(eps, beta)
     diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
-    if diagonal:
-        if is_plain_eager(mean_param):
-            fused = kl_diag_projection_fast(
-                mean_param,
-                tril_param,
-                q_mean,
-                q_scale_tril,
-                eps,
-                beta,
-                True,
-                lambda m, lam: _entropy_kl_diag(
-                    m,
-                    lam,
-                    q_mean,
-                    q_scale_tril,
-                    as_bound(eps, q_mean),
-                    as_bound(beta, q_mean),
-                    False,
-                ),
-                _refine_entropy_kl if exact else None,
-            )
-            if fused is not None:
-                return fused
-        eps_t, beta_t = as_bound(eps, q_mean), as_bound(beta, q_mean)
-        return _entropy_kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, beta_t, exact)
+    if diagonal and is_plain_eager(mean_param):
+        fused = kl_diag_projection_fast(
+            mean_param,
+            tril_param,
+            q_mean,
+            q_scale_tril,
+            eps,
+            beta,
+            True,
+            lambda m, lam: _entropy_kl_diag(
+                m, lam, q_mean, q_scale_tril, as_bound(eps, q_mean), as_bound(beta, q_mean), False
+            ),
+            _refine_entropy_kl if exact else None,
+        )
+        if fused is not None:
+            return fused
+    # the eager paths (the fused one passes eps and beta as they are)
     eps_t, beta_t = as_bound(eps, q_mean), as_bound(beta, q_mean)
+    if diagonal:
+        return _entropy_kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, beta_t, exact)
     q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
     lam = torch.diagonal(tril_param, dim1=-2, dim2=-1)
     log_diag = lam + entropy_loss_shift(lam, q_log_diag, beta_t).unsqueeze(-1)
@@ -278,23 +272,23 @@ def kl_projection(
     """
     check_positive("eps", eps)
     diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
-    if diagonal:
-        if is_plain_eager(mean_param):
-            fused = kl_diag_projection_fast(
-                mean_param,
-                tril_param,
-                q_mean,
-                q_scale_tril,
-                eps,
-                0.0,
-                False,
-                lambda m, lam: _kl_diag(m, lam, q_mean, q_scale_tril, as_bound(eps, q_mean), False),
-                _refine_kl if exact else None,
-            )
-            if fused is not None:
-                return fused
-        return _kl_diag(mean_param, tril_param, q_mean, q_scale_tril, as_bound(eps, q_mean), exact)
+    if diagonal and is_plain_eager(mean_param):
+        fused = kl_diag_projection_fast(
+            mean_param,
+            tril_param,
+            q_mean,
+            q_scale_tril,
+            eps,
+            0.0,
+            False,
+            lambda m, lam: _kl_diag(m, lam, q_mean, q_scale_tril, as_bound(eps, q_mean), False),
+            _refine_kl if exact else None,
+        )
+        if fused is not None:
+            return fused
     eps_t = as_bound(eps, q_mean)
+    if diagonal:
+        return _kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, exact)
     log_diag = torch.diagonal(tril_param, dim1=-2, dim2=-1)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
     dampen_full = dampen_exact_full if exact else _dampen_full

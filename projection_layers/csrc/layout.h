@@ -262,7 +262,9 @@ struct RowLayout {
 #endif
   }
   V row(const T* x) const { return V(x[r]); }
-  bool natural() const { return false; }  // see TileLayout
+  // a row has no natural layout of its own (see TileLayout): natural() is false, and the rest
+  // exists only so that bodies written for both layouts compile; it is never called
+  bool natural() const { return false; }
   const T* natural_ptr(const T* X, int64_t) const { return X; }
   T* natural_ptr(T* X, int64_t) const { return X; }
   V spread(const V& v, int64_t) const { return v; }
@@ -292,26 +294,35 @@ struct RowLayout {
   }
 };
 
-// TileLayout::store_index for rows of d (full tiles, d > 1): element e of a tile in row-major
-// order is scratch entry (e % d) W + e / d
+// The index tables of TileLayout for rows of d (AVX-512; empty elsewhere), built once per call
+// by either driver: store_index (element e = r d + j of a tile in row-major order is scratch
+// entry j W + r) and spread_index (entry e lies in row r).
 template <typename T>
-inline std::vector<int32_t> tile_store_index(int64_t d) {
-  constexpr int W = lanes<T>();
-  std::vector<int32_t> index(static_cast<size_t>(d * W));
-  for (int64_t r = 0; r < W; ++r)  // e = r d + j (no division: built at every kernel call)
-    for (int64_t j = 0; j < d; ++j) index[r * d + j] = static_cast<int32_t>(j * W + r);
-  return index;
-}
+struct TileTables {
+  using I = at::vec::int_same_size_t<T>;
+  std::vector<int32_t> store_index;
+  std::vector<I> spread_index;
 
-// TileLayout::spread_index for rows of d: entry k W + l is (k W + l) / d
-template <typename T>
-inline std::vector<at::vec::int_same_size_t<T>> tile_spread_index(int64_t d) {
-  constexpr int W = lanes<T>();
-  std::vector<at::vec::int_same_size_t<T>> index(static_cast<size_t>(d * W));
-  for (int64_t r = 0; r < W; ++r)
-    for (int64_t j = 0; j < d; ++j) index[r * d + j] = static_cast<at::vec::int_same_size_t<T>>(r);
-  return index;
-}
+  explicit TileTables(int64_t d) {
+#if defined(CPU_CAPABILITY_AVX512)
+    constexpr int W = lanes<T>();
+    store_index.resize(static_cast<size_t>(d * W));
+    spread_index.resize(static_cast<size_t>(d * W));
+    for (int64_t r = 0; r < W; ++r)  // no division: this runs at every kernel call
+      for (int64_t j = 0; j < d; ++j) {
+        store_index[r * d + j] = static_cast<int32_t>(j * W + r);
+        spread_index[r * d + j] = static_cast<I>(r);
+      }
+#else
+    (void)d;
+#endif
+  }
+  void attach(TileLayout<T>& L) const {
+    if (store_index.empty()) return;
+    L.store_index = store_index.data();
+    if (L.d > 1) L.spread_index = spread_index.data();
+  }
+};
 
 // Runs body(L, scratch) over all rows of a [rows, d] problem in the layout chosen by d, in
 // parallel chunks; scratch holds n_buffers buffers (L.buf(scratch, k)) for the calling thread.
@@ -326,12 +337,8 @@ inline void for_each_row_block(int64_t rows, int64_t d, int n_buffers, const Bod
       std::vector<T> scratch(static_cast<size_t>(n_buffers) * std::max<int64_t>(d, 1) * W);
       TileLayout<T> L;
       L.d = d;
-#if defined(CPU_CAPABILITY_AVX512)
-      const std::vector<int32_t> store_index = tile_store_index<T>(d);
-      const auto spread_index = tile_spread_index<T>(d);
-      L.store_index = store_index.data();
-      if (d > 1) L.spread_index = spread_index.data();
-#endif
+      const TileTables<T> tables(d);
+      tables.attach(L);
       for (int64_t t = t0; t < t1; ++t) {
         L.r0 = t * W;
         L.nr = static_cast<int>(std::min<int64_t>(W, rows - L.r0));
@@ -380,13 +387,10 @@ inline void for_each_row_group(int64_t rows, int64_t d, int n_buffers, int64_t r
     for (int k = 0; k < group; ++k) sc[k] = scratch.data() + k * unit_elems;
     if (tiles) {
       std::array<TileLayout<T>, kGroup> Ls{};
-      std::vector<int32_t> store_index;
-#if defined(CPU_CAPABILITY_AVX512)
-      store_index = tile_store_index<T>(d);
-#endif
+      const TileTables<T> tables(d);
       for (auto& L : Ls) {
         L.d = d;
-        if (!store_index.empty()) L.store_index = store_index.data();
+        tables.attach(L);
       }
       for (int64_t g = g0; g < g1; ++g) {
         int count = 0;

@@ -9,6 +9,15 @@
 
 namespace projection_layers {
 
+// 1/k! for k = 0..N (computed in double: 13! is exact there), Taylor coefficients of exp
+template <typename T, int N>
+constexpr std::array<T, N + 1> inverse_factorials() {
+  std::array<T, N + 1> c{};
+  double f = 1.0;
+  for (int k = 0; k <= N; ++k) c[k] = static_cast<T>(1.0 / (f *= (k > 0 ? k : 1)));
+  return c;
+}
+
 // exp(x) within 1 ulp, inline (at::vec's Sleef exp is a call, around which the compiler spills
 // every live vector register) with AVX-512: n = round(x log2 e), r = x - n ln 2 (two parts),
 // Taylor polynomial of e^r on |r| <= ln(2)/2 (through r^7 for float, r^13 for double: truncation
@@ -22,12 +31,7 @@ inline at::vec::Vectorized<T> fast_exp(const at::vec::Vectorized<T>& x) {
   using at::vec::fmadd;
   constexpr bool kFloat = sizeof(T) == 4;
   constexpr int kTerms = kFloat ? 7 : 13;
-  constexpr auto inv_fact = [] {
-    std::array<T, kTerms + 1> c{};
-    double f = 1.0;
-    for (int k = 0; k <= kTerms; ++k) c[k] = static_cast<T>(1.0 / (f *= (k > 0 ? k : 1)));
-    return c;
-  }();
+  constexpr auto inv_fact = inverse_factorials<T, kTerms>();
   const V lo(kFloat ? T(-104) : T(-746)), hi(kFloat ? T(89) : T(710));
   V n, xc, r;
   if constexpr (kFloat) {
@@ -68,12 +72,7 @@ inline void exp_expm1(const at::vec::Vectorized<T>& t, at::vec::Vectorized<T>& e
   constexpr int kTerms = sizeof(T) == 4 ? 8 : 13;  // highest power of t
   e = fast_exp(t);
   // Horner on 1/k!: p = 1/2! + t (1/3! + t (...)), expm1 = t + t^2 p
-  constexpr auto inv_fact = [] {
-    std::array<T, kTerms + 1> c{};
-    double f = 1.0;
-    for (int k = 0; k <= kTerms; ++k) c[k] = static_cast<T>(1.0 / (f *= (k > 0 ? k : 1)));
-    return c;
-  }();
+  constexpr auto inv_fact = inverse_factorials<T, kTerms>();
   V p(inv_fact[kTerms]);
   for (int k = kTerms - 1; k >= 2; --k) p = at::vec::fmadd(p, t, V(inv_fact[k]));
   const V poly = at::vec::fmadd(t * t, p, t);
