@@ -272,6 +272,8 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
         ctx.kernels, ctx.reference, ctx.entropy = kernels, reference, entropy
         ctx.save_for_backward(mean, lam, q_mean, q_std, new_std, big_e, saved)
         ctx.mark_non_differentiable(saved)
+        # no zero gradient for `saved` ([9, rows]; filling it cost a fifth of the backward)
+        ctx.set_materialize_grads(False)
         return new_mean, new_std, saved
 
     @staticmethod

@@ -52,7 +52,129 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
     const V zero(0), one(1), half(0.5), two(2), inv_d(T(1) / T(d));
     const V tiny(std::numeric_limits<T>::min()), eps_all(static_cast<T>(eps_scalar));
     const V beta_all(static_cast<T>(beta_scalar));
+    // F2: (s, e) from A
+    const auto f2 = [&](const V& A, const V& beta) {
+      if (!entropy) return std::array<V, 2>{zero, zero - A};
+      const V h = A + beta;
+      return std::array<V, 2>{at::vec::maximum(zero - h, zero) * inv_d,
+                              beta - at::vec::maximum(h, zero)};
+    };
+    // F4 from (m, r, e)
+    struct Eta {
+      V on, e_pos, num, den_s, eta_ok, eta;
+    };
+    const auto f4 = [&](const V& m, const V& r, const V& e, const V& eps) {
+      const V kl = m + r + e;
+      const V on = kl > eps;
+      const V e_pos = entropy ? (e >= zero) : zero;
+      const V num = entropy ? eps - select(e_pos, e, zero) : eps;
+      const V den = entropy ? m + r : kl;
+      const V den_s = select(on, den, one);
+      const V eta_raw = select(on, num / den_s, zero);
+      const V eta_ok = on & (eta_raw > zero) & (eta_raw <= one);
+      const V eta = select(on, at::vec::clamp(eta_raw, zero, one), half);
+      return Eta{on, e_pos, num, den_s, eta_ok, eta};
+    };
+    // F6 (the row part: move and eta1), then the record of the row for the backward
+    const auto f6 = [&](const Eta& k, const V& m, const V& r, const V& e2, const V& eps) {
+      const V t1 = eps - (k.eta * r + e2);
+      const V move = k.on & (m > t1);
+      const V ratio_raw = t1 / select(move, m, one);
+      const V ratio_ok = move & (ratio_raw >= tiny) & (ratio_raw <= one);
+      const V eta1 = select(move, at::vec::clamp(ratio_raw, tiny, one).sqrt(), one);
+      return std::array<V, 3>{move, ratio_ok, eta1};
+    };
+    const auto record = [&](auto& L, const Eta& k, const V& s, const V& m, const V& r,
+                            const V& move, const V& ratio_ok, const V& eta1) {
+      const V c_den = select(k.eta_ok, one / k.den_s, zero);
+      const V c_num = select(k.eta_ok & k.e_pos, one / select(k.eta_ok, k.num, one), zero);
+      const V c_mu = select(ratio_ok, one / (two * eta1 * select(ratio_ok, m, one)), zero);
+      const V saved_rows[kSaved] = {select(k.on, one, zero), s, select(k.on, k.eta, zero), r,
+                                    c_den, c_num, c_mu, eta1, select(move, one, zero)};
+      for (int i = 0; i < kSaved; ++i) L.put_row(saved_rows[i], SV + i * rows);
+    };
+    // F5's choice of path for a block: none active, the direct sum (exp(2 rho) a normal number
+    // in every lane), or log space
+    const auto f5_path = [&](const V& on, const V& hi, const V& lo) {
+      const int lanes_off = on.zero_mask();
+      const bool none_on = lanes_off == (1 << lanes<T>()) - 1;
+      const bool direct =
+          ((hi < V(kSafeHalfExp<T>)) & (lo > V(-kSafeHalfExp<T>))).zero_mask() == 0;
+      return std::array<bool, 3>{none_on, lanes_off != 0, direct};
+    };
+    constexpr int64_t W = lanes<T>();
     for_each_row_block<T>(rows, d, 8, [&](auto& L, T* scratch) {
+      const V eps = eps_per_row ? L.row(EPS) : eps_all;
+      const V beta = beta_per_row ? L.row(BETA) : beta_all;
+      if (L.natural()) {
+        // tiles (AVX-512): elementwise steps on the tensor's own layout (no transposes), per-row
+        // values spread to it, row sums by gathers from scratch in the transposed path's order
+        T *t_a = L.buf(scratch, 0), *t_w = L.buf(scratch, 1), *t_x = L.buf(scratch, 2);
+        T* t_l = L.buf(scratch, 3);
+        const auto nat = [&](const T* X, int64_t k) { return V::loadu(L.natural_ptr(X, k)); };
+        const auto row_sum = [&](const T* b) {
+          V acc = zero;
+          for (int64_t j = 0; j < d; ++j) acc = acc + L.gather_col(b, j);
+          return acc;
+        };
+        for (int64_t k = 0; k < d; ++k) {  // F1
+          const V w = (nat(MU, k) - nat(QM, k)) / nat(QS, k);
+          (nat(LAM, k) - nat(LQ, k)).store(t_a + k * W);
+          (w * w).store(t_w + k * W);
+        }
+        const V m = half * row_sum(t_w);
+        const auto [s, e] = f2(row_sum(t_a), beta);
+        V hi = zero, lo = zero;
+        for (int64_t k = 0; k < d; ++k) {  // F3
+          const V rk = V::loadu(t_a + k * W) + L.spread(s, k);
+          rk.store(t_a + k * W);  // t_a now holds rho
+          V ek, xk;
+          exp_expm1(two * rk, ek, xk);
+          ek.store(L.natural_ptr(EX, k));
+          xk.store(t_x + k * W);
+          hi = at::vec::maximum(hi, rk);
+          lo = at::vec::minimum(lo, rk);
+        }
+        const V r = half * row_sum(t_x);
+        const Eta k4 = f4(m, r, e, eps);
+        const auto [none_on, any_off, direct] = f5_path(k4.on, hi, lo);
+        V e2 = zero;
+        if (none_on) {
+          for (int64_t k = 0; k < d; ++k)
+            fast_exp(nat(LAM, k) + L.spread(s, k)).store(L.natural_ptr(NS, k));
+        } else {
+          const V keep = one - k4.eta;
+          const V log_keep = direct ? zero : (zero - k4.eta).log1p();
+          const V log_eta = direct ? zero : k4.eta.log();
+          for (int64_t k = 0; k < d; ++k) {  // F5
+            const V on_k = L.spread(k4.on, k), eta_k = L.spread(k4.eta, k);
+            V out, log_mix;
+            if (direct) {
+              const V mix = at::vec::fmadd(eta_k, nat(EX, k), L.spread(keep, k));
+              out = nat(QS, k) * mix.sqrt();
+              if (any_off) out = select(on_k, out, fast_exp(nat(LAM, k) + L.spread(s, k)));
+              log_mix = fast_log(mix);
+            } else {
+              const V lk = L.spread(log_keep, k);
+              const V b = L.spread(log_eta, k) + two * V::loadu(t_a + k * W);
+              const V t = (zero - (lk - b).abs()).exp();
+              log_mix = at::vec::maximum(lk, b) + t.log1p();
+              out = select(on_k, nat(LQ, k) + half * log_mix, nat(LAM, k) + L.spread(s, k)).exp();
+            }
+            out.store(L.natural_ptr(NS, k));
+            select(on_k, log_mix, zero).store(t_l + k * W);
+          }
+          e2 = zero - half * row_sum(t_l);
+        }
+        const auto [move, ratio_ok, eta1] = f6(k4, m, r, e2, eps);
+        for (int64_t k = 0; k < d; ++k) {  // F6, the mean
+          const V mu = nat(MU, k), qm = nat(QM, k);
+          select(L.spread(move, k), qm + L.spread(eta1, k) * (mu - qm), mu)
+              .store(L.natural_ptr(NM, k));
+        }
+        record(L, k4, s, m, r, move, ratio_ok, eta1);
+        return;
+      }
       T *mu = L.buf(scratch, 0), *lm = L.buf(scratch, 1), *qm = L.buf(scratch, 2);
       T *qs = L.buf(scratch, 3), *lq = L.buf(scratch, 4), *dl = L.buf(scratch, 5);
       T *rho = L.buf(scratch, 6), *ex = L.buf(scratch, 7);
@@ -61,8 +183,6 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       L.load(QM, qm);
       L.load(QS, qs, T(1));
       L.load(LQ, lq);
-      const V eps = eps_per_row ? L.row(EPS) : eps_all;
-      const V beta = beta_per_row ? L.row(BETA) : beta_all;
       // F1
       V sum_a = zero, sum_w2 = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
@@ -74,14 +194,8 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
         sum_a = sum_a + L.keep(j, aj, T(0));
         sum_w2 = sum_w2 + L.keep(j, wj * wj, T(0));
       }
-      const V A = L.sum(sum_a), m = half * L.sum(sum_w2);
-      // F2
-      V s = zero, e = zero - A;
-      if (entropy) {
-        const V h = A + beta;
-        s = at::vec::maximum(zero - h, zero) * inv_d;
-        e = beta - at::vec::maximum(h, zero);
-      }
+      const V m = half * L.sum(sum_w2);
+      const auto [s, e] = f2(L.sum(sum_a), beta);
       // F3
       V sum_x = zero, hi = zero, lo = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
@@ -95,26 +209,14 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
         lo = at::vec::minimum(lo, L.keep(j, rj, T(0)));
       }
       const V r = half * L.sum(sum_x);
-      hi = L.max(hi);
-      lo = zero - L.max(zero - lo);
-      // F4
-      const V kl = m + r + e;
-      const V on = kl > eps;
-      const V e_pos = entropy ? (e >= zero) : zero;
-      const V num = entropy ? eps - select(e_pos, e, zero) : eps;
-      const V den = entropy ? m + r : kl;
-      const V den_s = select(on, den, one);
-      const V eta_raw = select(on, num / den_s, zero);
-      const V eta_ok = on & (eta_raw > zero) & (eta_raw <= one);
-      const V eta = select(on, at::vec::clamp(eta_raw, zero, one), half);
+      const Eta k4 = f4(m, r, e, eps);
       // F5: log_mix = log((1 - eta) + eta exp(2 rho)), the new std exp(lq + log_mix / 2) where
       // active, exp(lam + s) elsewhere. Where exp(2 rho) is a normal number in every lane the
       // mixture is summed directly (two non-negative terms: no cancellation) and the std is
       // q_std sqrt(mix); otherwise (log-std gaps near the exponent range) the log-space
       // logaddexp of the reference. Lanes of one kind skip the other's work.
-      const int lanes_off = on.zero_mask();
-      const bool none_on = lanes_off == (1 << lanes<T>()) - 1, any_off = lanes_off != 0;
-      const bool direct = ((hi < V(kSafeHalfExp<T>)) & (lo > V(-kSafeHalfExp<T>))).zero_mask() == 0;
+      const auto [none_on, any_off, direct] = f5_path(k4.on, L.max(hi), zero - L.max(zero - lo));
+      const V on = k4.on, eta = k4.eta;
       V sum_mix = zero;
       if (none_on) {
         for (int64_t j = 0; j < L.cols(); ++j) L.set_col(lq, j, fast_exp(L.col(lm, j) + s));
@@ -140,22 +242,13 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       }
       const V e2 = zero - half * L.sum(sum_mix);
       // F6
-      const V t1 = eps - (eta * r + e2);
-      const V move = on & (m > t1);
-      const V ratio_raw = t1 / select(move, m, one);
-      const V ratio_ok = move & (ratio_raw >= tiny) & (ratio_raw <= one);
-      const V eta1 = select(move, at::vec::clamp(ratio_raw, tiny, one).sqrt(), one);
+      const auto [move, ratio_ok, eta1] = f6(k4, m, r, e2, eps);
       for (int64_t j = 0; j < L.cols(); ++j)
         L.set_col(qm, j, select(move, L.col(qm, j) + eta1 * L.col(dl, j), L.col(mu, j)));
       L.store(qm, NM);
       L.store(lq, NS);
       L.store(ex, EX);
-      const V c_den = select(eta_ok, one / den_s, zero);
-      const V c_num = select(eta_ok & e_pos, one / select(eta_ok, num, one), zero);
-      const V c_mu = select(ratio_ok, one / (two * eta1 * select(ratio_ok, m, one)), zero);
-      const V saved_rows[kSaved] = {select(on, one, zero), s, select(on, eta, zero), r, c_den,
-                                    c_num, c_mu, eta1, select(move, one, zero)};
-      for (int k = 0; k < kSaved; ++k) L.put_row(saved_rows[k], SV + k * rows);
+      record(L, k4, s, m, r, move, ratio_ok, eta1);
     });
   });
   return {new_mean, new_std, big_e, saved};
