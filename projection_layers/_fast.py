@@ -28,6 +28,7 @@ from torch import Tensor
 
 from ._kernels import kernels_for
 from .gaussian import LOG_2PI_E
+from .validation import raise_bad_diagonal
 
 _NO_ROWS: dict[torch.dtype, Tensor] = {}
 
@@ -246,14 +247,20 @@ def entropy_projection_diag_fast(
     return std if flat is lam else std.reshape(*batch, d)
 
 
-def _kl_diag_kernel(kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy):
+def _kl_diag_kernel(
+    kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy, q_name
+):
     """``kl_diag_forward`` on ``[rows, d]``: (new mean, new std, E = exp(2 rho), saved [9, rows])
-    (the per-row record of ``csrc/kl_diag.cpp``)."""
+    (the per-row record of ``csrc/kl_diag.cpp``). Raises ``ValueError`` naming ``q_name`` where
+    q_std is not positive and finite (the kernel checks it as it reads it; None: no check)."""
     e_rows = _no_rows(mean.dtype) if eps_rows is None else eps_rows
     b_rows = _no_rows(mean.dtype) if beta_rows is None else beta_rows
-    return kernels.kl_diag_forward(
-        mean, lam, q_mean, q_std, q_std.log(), e_rows, eps, b_rows, beta, entropy
+    q_ok, outs = kernels.kl_diag_forward(
+        mean, lam, q_mean, q_std, e_rows, eps, b_rows, beta, entropy
     )
+    if not q_ok and q_name is not None:
+        raise_bad_diagonal(q_name, q_std)
+    return outs
 
 
 class _KLDiagProjectionKernel(torch.autograd.Function):
@@ -264,10 +271,22 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
 
     @staticmethod
     def forward(
-        ctx, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy, kernels, reference
+        ctx,
+        mean,
+        lam,
+        q_mean,
+        q_std,
+        eps_rows,
+        eps,
+        beta_rows,
+        beta,
+        entropy,
+        q_name,
+        kernels,
+        reference,
     ):
         new_mean, new_std, big_e, saved = _kl_diag_kernel(
-            kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy
+            kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy, q_name
         )
         ctx.kernels, ctx.reference, ctx.entropy = kernels, reference, entropy
         ctx.save_for_backward(mean, lam, q_mean, q_std, new_std, big_e, saved)
@@ -304,7 +323,7 @@ class _KLDiagProjectionKernel(torch.autograd.Function):
                 saved,
                 ctx.entropy,
             )
-        return g_m, g_l, *([None] * 9)
+        return g_m, g_l, *([None] * 10)
 
 
 def kl_diag_projection_fast(
@@ -317,10 +336,13 @@ def kl_diag_projection_fast(
     entropy: bool,
     reference: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
     refine: Callable[..., Tensor] | None = None,
+    q_name: str | None = None,
 ) -> tuple[Tensor, Tensor] | None:
     """The diagonal ``entropy_kl_projection`` (``entropy=True``) or ``kl_projection`` as one
     fused node, or None where the kernels do not apply (not CPU float32/float64, or gradients
-    wanted for q, eps or beta). ``reference(mean, lam)`` gives second derivatives.
+    wanted for q, eps or beta). ``reference(mean, lam)`` gives second derivatives. Where
+    ``q_name`` is given, a q_std that is not positive and finite raises ``ValueError`` naming it
+    (the callers' check of q, done by the kernel; None: unchecked).
 
     ``refine(mean, lam, q_mean, q_std, eps, beta, eta, kernels) -> std``, if given, recomputes
     the std of the rows where the closed form lands strictly inside the KL bound (active, mean
@@ -351,11 +373,11 @@ def kl_diag_projection_fast(
 
     if torch.is_grad_enabled() and (mean.requires_grad or lam.requires_grad):
         new_mean, new_std, saved = _KLDiagProjectionKernel.apply(
-            *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, kernels, flat_reference
+            *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, q_name, kernels, flat_reference
         )
     else:  # no graph to record: the kernel alone (an autograd.Function costs ~20 us per call)
         new_mean, new_std, _, saved = _kl_diag_kernel(
-            kernels, *flat, eps_rows, eps_f, beta_rows, beta_f, entropy
+            kernels, *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, q_name
         )
     if refine is not None:
         # rows where the KL bound is active and the mean kept: the closed form lands inside there

@@ -53,6 +53,7 @@ from .validation import (
     check_positive,
     covariance_kind,
     is_plain_eager,
+    validate_args_enabled,
 )
 
 # eta2 from (m, r, e, eps, active): the covariance share of the KL budget.
@@ -139,16 +140,34 @@ def _dampen_full(
     return new_mean, new_tril
 
 
-def _check_inputs(
+_Q_STD = "q_scale_tril (q's std)"  # the name in errors about a diagonal q
+
+
+def _check_shapes(
     mean_param: Tensor, tril_param: Tensor, q_mean: Tensor, q_scale_tril: Tensor
 ) -> bool:
+    """Check the shapes; True for a diagonal Gaussian."""
     diagonal = covariance_kind(q_mean, q_scale_tril)
     d = q_mean.shape[-1]
     check_last_dim("mean_param", mean_param, d)
     check_last_dim("tril_param", tril_param, d, trailing=1 if diagonal else 2)
-    q_diag = q_scale_tril if diagonal else torch.diagonal(q_scale_tril, dim1=-2, dim2=-1)
-    check_cholesky_diagonal("q_scale_tril" if not diagonal else "q_scale_tril (q's std)", q_diag)
     return diagonal
+
+
+def _check_q(diagonal: bool, q_scale_tril: Tensor) -> None:
+    """Check q's Cholesky diagonal (or std): positive and finite."""
+    if diagonal:
+        check_cholesky_diagonal(_Q_STD, q_scale_tril)
+    else:
+        check_cholesky_diagonal(
+            "q_scale_tril", torch.diagonal(q_scale_tril, dim1=-2, dim2=-1)
+        )
+
+
+def _fused_q_name() -> str | None:
+    """The name the fused kernels raise under for a bad q std (they check it as they read it),
+    or None where value checks are off."""
+    return _Q_STD if validate_args_enabled() else None
 
 
 def _entropy_kl_diag(
@@ -222,7 +241,7 @@ def entropy_kl_projection(
             diagonal in ``q_scale_tril``.
     """
     check_eps_beta(eps, beta)
-    diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
+    diagonal = _check_shapes(mean_param, tril_param, q_mean, q_scale_tril)
     if diagonal and is_plain_eager(mean_param):
         fused = kl_diag_projection_fast(
             mean_param,
@@ -236,9 +255,11 @@ def entropy_kl_projection(
                 m, lam, q_mean, q_scale_tril, as_bound(eps, q_mean), as_bound(beta, q_mean), False
             ),
             _refine_entropy_kl if exact else None,
+            _fused_q_name(),
         )
         if fused is not None:
             return fused
+    _check_q(diagonal, q_scale_tril)
     # the eager paths (the fused one passes eps and beta as they are)
     eps_t, beta_t = as_bound(eps, q_mean), as_bound(beta, q_mean)
     if diagonal:
@@ -271,7 +292,7 @@ def kl_projection(
     Args and returns as :func:`entropy_kl_projection`, without ``beta`` (``exact`` likewise).
     """
     check_positive("eps", eps)
-    diagonal = _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
+    diagonal = _check_shapes(mean_param, tril_param, q_mean, q_scale_tril)
     if diagonal and is_plain_eager(mean_param):
         fused = kl_diag_projection_fast(
             mean_param,
@@ -283,9 +304,11 @@ def kl_projection(
             False,
             lambda m, lam: _kl_diag(m, lam, q_mean, q_scale_tril, as_bound(eps, q_mean), False),
             _refine_kl if exact else None,
+            _fused_q_name(),
         )
         if fused is not None:
             return fused
+    _check_q(diagonal, q_scale_tril)
     eps_t = as_bound(eps, q_mean)
     if diagonal:
         return _kl_diag(mean_param, tril_param, q_mean, q_scale_tril, eps_t, exact)

@@ -83,11 +83,17 @@ def check_cholesky_diagonal(name: str, diag: Tensor) -> None:
     # projection); a NaN makes both extremes NaN, which fails both comparisons
     lo, hi = torch.aminmax(diag)
     if not (lo.item() > 0 and hi.item() < math.inf):  # two item()s cost less than tensor ops
-        bad = diag[~((diag > 0) & torch.isfinite(diag))].flatten()[:3].tolist()
-        raise ValueError(
-            f"{name} must have a positive, finite diagonal (allowed range (0, inf)); "
-            f"found entries such as {bad}"
-        )
+        raise_bad_diagonal(name, diag)
+
+
+def raise_bad_diagonal(name: str, diag: Tensor) -> None:
+    """The ``ValueError`` of :func:`check_cholesky_diagonal` for a diagonal known to be bad
+    (the fused kernels check q's std as they read it)."""
+    bad = diag[~((diag > 0) & torch.isfinite(diag))].flatten()[:3].tolist()
+    raise ValueError(
+        f"{name} must have a positive, finite diagonal (allowed range (0, inf)); "
+        f"found entries such as {bad}"
+    )
 
 
 def check_last_dim(name: str, t: Tensor, d: int, trailing: int = 1) -> None:

@@ -12,6 +12,7 @@ import torch
 
 from projection_layers import _kernels
 from projection_layers import functional as PF
+from projection_layers import set_validate_args
 from projection_layers.gaussian import kl_parts_log_std
 
 SIZES = [1, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 63, 64, 65, 100, 129]
@@ -489,3 +490,32 @@ def test_the_kernels_log_is_within_1_ulp(dtype):
     assert float(ulps[ref != 0].max()) <= 1.0  # printed 0.65 (float32), 0.99999 (float64)
     special = torch.tensor([0.0, -0.0, -1.0, math.inf, -math.inf, math.nan, 1.0], dtype=dtype)
     torch.testing.assert_close(_kernels._load().fast_log(special), special.log(), equal_nan=True)
+
+
+@pytest.mark.parametrize("d", [1, 3, 70])  # a tile of one column, natural tiles, row mode
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
+@pytest.mark.parametrize("kernels_on", [True, False])
+def test_a_bad_q_std_is_named_on_every_path(d, bad, kernels_on, monkeypatch):
+    # the fused KL kernels check q's std as they read it (no separate pass); the error must be
+    # the eager path's, wherever the bad entry lies (a full tile, the partial last tile, a tail)
+    monkeypatch.setattr(_kernels, "_ENABLED", kernels_on)
+    rows = 37
+    gen = torch.Generator().manual_seed(5)
+    for dtype in (torch.float32, torch.float64):
+        for where in (0, rows * d - 1, 17 * d + d // 2):
+            mean = torch.randn(rows, d, generator=gen, dtype=dtype)
+            lam = torch.randn(rows, d, generator=gen, dtype=dtype)
+            q_mean = torch.zeros(rows, d, dtype=dtype)
+            q_std = torch.ones(rows, d, dtype=dtype)
+            q_std.view(-1)[where] = bad
+            for grad in (False, True):
+                m, lm = mean.clone().requires_grad_(grad), lam.clone().requires_grad_(grad)
+                with pytest.raises(ValueError, match=r"q_scale_tril \(q's std\).*positive"):
+                    PF.entropy_kl_projection(m, lm, q_mean, q_std, 0.1, 0.05)
+                with pytest.raises(ValueError, match=r"q_scale_tril \(q's std\).*positive"):
+                    PF.kl_projection(m, lm, q_mean, q_std, 0.1, exact=True)
+    set_validate_args(False)  # value checks off: no error (the result is the user's problem)
+    try:
+        PF.entropy_kl_projection(mean, lam, q_mean, q_std, 0.1, 0.05)
+    finally:
+        set_validate_args(True)

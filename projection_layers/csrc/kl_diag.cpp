@@ -6,8 +6,10 @@
 #include <ATen/ATen.h>
 
 #include <array>
+#include <atomic>
 #include <cmath>
 #include <limits>
+#include <tuple>
 
 #include "layout.h"
 #include "vmath.h"
@@ -25,25 +27,27 @@ template <typename T>
 constexpr T kSafeHalfExp = sizeof(T) == 4 ? T(40) : T(350);
 }  // namespace
 
-// mean, lam, q_mean, q_std, q_log_std (log q_std, from torch's faster vectorised log): [rows, d];
-// eps_rows/beta_rows: [rows] or empty (then the scalars).
-// Returns (new_mean, new_std, E = exp(2 rho) [rows, d] (F3's, for the backward), saved [9, rows]).
-std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor& lam,
-                                        const at::Tensor& q_mean, const at::Tensor& q_std,
-                                        const at::Tensor& q_log_std, const at::Tensor& eps_rows,
-                                        double eps_scalar,
-                                        const at::Tensor& beta_rows, double beta_scalar,
-                                        bool entropy) {
+// mean, lam, q_mean, q_std: [rows, d]; eps_rows/beta_rows: [rows] or empty (then the scalars).
+// log q_std is taken here (a separate torch.log pass cost more in reading and writing memory than
+// the kernel's log), and so is the check of q_std (> 0 and finite, which the callers must
+// raise on: the first element of the result): the kernel reads q_std anyway.
+// Returns (q_std_ok, [new_mean, new_std, E = exp(2 rho) [rows, d] (F3's, for the backward),
+// saved [9, rows]]).
+std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
+    const at::Tensor& mean, const at::Tensor& lam, const at::Tensor& q_mean,
+    const at::Tensor& q_std, const at::Tensor& eps_rows, double eps_scalar,
+    const at::Tensor& beta_rows, double beta_scalar, bool entropy) {
   const int64_t rows = mean.size(0), d = mean.size(1);
   auto new_mean = at::empty_like(mean);
   auto new_std = at::empty_like(mean);
   auto big_e = at::empty_like(mean);
   auto saved = at::empty({kSaved, rows}, mean.options());
+  std::atomic<bool> q_ok{true};
   AT_DISPATCH_FLOATING_TYPES(mean.scalar_type(), "kl_diag_forward", [&] {
     using T = scalar_t;
     using V = Vectorized<T>;
     const T *MU = mean.data_ptr<T>(), *LAM = lam.data_ptr<T>();
-    const T *QM = q_mean.data_ptr<T>(), *QS = q_std.data_ptr<T>(), *LQ = q_log_std.data_ptr<T>();
+    const T *QM = q_mean.data_ptr<T>(), *QS = q_std.data_ptr<T>();
     const bool eps_per_row = eps_rows.numel() > 0, beta_per_row = beta_rows.numel() > 0;
     const T* EPS = eps_per_row ? eps_rows.data_ptr<T>() : nullptr;
     const T* BETA = beta_per_row ? beta_rows.data_ptr<T>() : nullptr;
@@ -51,7 +55,11 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
     T* EX = big_e.data_ptr<T>();
     const V zero(0), one(1), half(0.5), two(2), inv_d(T(1) / T(d));
     const V tiny(std::numeric_limits<T>::min()), eps_all(static_cast<T>(eps_scalar));
-    const V beta_all(static_cast<T>(beta_scalar));
+    const V beta_all(static_cast<T>(beta_scalar)), inf(std::numeric_limits<T>::infinity());
+    // q_std > 0 and finite in every lane of qs (NaN fails both)
+    const auto q_valid = [&](const V& qs) {
+      return ((qs > zero) & (qs < inf)).zero_mask() == 0;
+    };
     // F2: (s, e) from A
     const auto f2 = [&](const V& A, const V& beta) {
       if (!entropy) return std::array<V, 2>{zero, zero - A};
@@ -117,11 +125,15 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
           for (int64_t j = 0; j < d; ++j) acc = acc + L.gather_col(b, j);
           return acc;
         };
+        bool ok = true;
         for (int64_t k = 0; k < d; ++k) {  // F1
-          const V w = (nat(MU, k) - nat(QM, k)) / nat(QS, k);
-          (nat(LAM, k) - nat(LQ, k)).store(t_a + k * W);
+          const V qs = nat(QS, k);
+          ok = ok && q_valid(qs);
+          const V w = (nat(MU, k) - nat(QM, k)) / qs;
+          (nat(LAM, k) - fast_log(qs)).store(t_a + k * W);
           (w * w).store(t_w + k * W);
         }
+        if (!ok) q_ok.store(false, std::memory_order_relaxed);
         const V m = half * row_sum(t_w);
         const auto [s, e] = f2(row_sum(t_a), beta);
         V hi = zero, lo = zero;
@@ -159,7 +171,8 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
               const V b = L.spread(log_eta, k) + two * V::loadu(t_a + k * W);
               const V t = (zero - (lk - b).abs()).exp();
               log_mix = at::vec::maximum(lk, b) + t.log1p();
-              out = select(on_k, nat(LQ, k) + half * log_mix, nat(LAM, k) + L.spread(s, k)).exp();
+              const V lq = fast_log(nat(QS, k));
+              out = select(on_k, lq + half * log_mix, nat(LAM, k) + L.spread(s, k)).exp();
             }
             out.store(L.natural_ptr(NS, k));
             select(on_k, log_mix, zero).store(t_l + k * W);
@@ -182,10 +195,12 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       L.load(LAM, lm);
       L.load(QM, qm);
       L.load(QS, qs, T(1));
-      L.load(LQ, lq);
       // F1
       V sum_a = zero, sum_w2 = zero;
+      bool ok = true;
       for (int64_t j = 0; j < L.cols(); ++j) {
+        ok = ok && q_valid(L.col(qs, j));
+        L.set_col(lq, j, fast_log(L.col(qs, j)));
         const V aj = L.col(lm, j) - L.col(lq, j);
         const V dj = L.col(mu, j) - L.col(qm, j);
         const V wj = dj / L.col(qs, j);
@@ -194,6 +209,7 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
         sum_a = sum_a + L.keep(j, aj, T(0));
         sum_w2 = sum_w2 + L.keep(j, wj * wj, T(0));
       }
+      if (!ok) q_ok.store(false, std::memory_order_relaxed);
       const V m = half * L.sum(sum_w2);
       const auto [s, e] = f2(L.sum(sum_a), beta);
       // F3
@@ -251,7 +267,7 @@ std::vector<at::Tensor> kl_diag_forward(const at::Tensor& mean, const at::Tensor
       record(L, k4, s, m, r, move, ratio_ok, eta1);
     });
   });
-  return {new_mean, new_std, big_e, saved};
+  return {q_ok.load(), {new_mean, new_std, big_e, saved}};
 }
 
 // E: the forward's. Returns (grad_mean, grad_lam).

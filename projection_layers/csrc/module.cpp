@@ -9,9 +9,10 @@ at::Tensor entropy_diag_node(const at::Tensor&, const at::Tensor&, double, doubl
 std::vector<at::Tensor> softmax_projection_forward(const at::Tensor&, const at::Tensor&, double,
                                                    double);
 at::Tensor softmax_projection_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&);
-std::vector<at::Tensor> kl_diag_forward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                        const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                        double, const at::Tensor&, double, bool);
+std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(const at::Tensor&, const at::Tensor&,
+                                                          const at::Tensor&, const at::Tensor&,
+                                                          const at::Tensor&, double,
+                                                          const at::Tensor&, double, bool);
 std::vector<at::Tensor> kl_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                          const at::Tensor&, const at::Tensor&, const at::Tensor&,
                                          const at::Tensor&, const at::Tensor&, bool);
@@ -47,8 +48,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("softmax_exact_backward", &softmax_exact_backward,
         "(grad out, grad v rows or empty, out, log_r, v, slope) -> (grad logits, grad beta)");
   m.def("kl_diag_forward", &kl_diag_forward,
-        "Sec. 3 diagonal: (mean, lam, q_mean, q_std, log q_std, eps rows or empty, eps, beta rows or empty, "
-        "beta, entropy) -> (mean, std, E = exp(2 rho), saved [9, rows])");
+        "Sec. 3 diagonal: (mean, lam, q_mean, q_std, eps rows or empty, eps, beta rows or empty, "
+        "beta, entropy) -> (q_std > 0 and finite, [mean, std, E = exp(2 rho), saved [9, rows]])");
   m.def("kl_diag_backward", &kl_diag_backward,
         "(g_mean, g_std, mean, q_mean, q_std, new std, E, saved, entropy) -> (g_mean, g_lam)");
   m.def("exp_expm1", &exp_expm1_tensor, "(exp(t), expm1(t)) of a contiguous tensor (tests)");
