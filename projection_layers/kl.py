@@ -159,9 +159,7 @@ def _check_q(diagonal: bool, q_scale_tril: Tensor) -> None:
     if diagonal:
         check_cholesky_diagonal(_Q_STD, q_scale_tril)
     else:
-        check_cholesky_diagonal(
-            "q_scale_tril", torch.diagonal(q_scale_tril, dim1=-2, dim2=-1)
-        )
+        check_cholesky_diagonal("q_scale_tril", torch.diagonal(q_scale_tril, dim1=-2, dim2=-1))
 
 
 def _fused_q_name() -> str | None:

@@ -10,9 +10,8 @@ import math
 import pytest
 import torch
 
-from projection_layers import _kernels
+from projection_layers import _kernels, set_validate_args
 from projection_layers import functional as PF
-from projection_layers import set_validate_args
 from projection_layers.gaussian import kl_parts_log_std
 
 SIZES = [1, 2, 3, 7, 8, 9, 15, 16, 17, 31, 32, 33, 63, 64, 65, 100, 129]
