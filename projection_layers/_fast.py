@@ -11,14 +11,16 @@ backward passes, so that a call costs a few tensor passes instead of the dozens 
 kernels, the soft-max and entropy nodes run the eager tensor ops below and the others the
 reference (same results up to rounding). Where a second derivative is requested
 (``create_graph=True``, as in TRPO's Fisher-vector products) the backward differentiates the
-reference graph instead, so higher derivatives are those of the reference implementation; the
-entropy layer's C++ node (``csrc/autograd_nodes.cpp``) differentiates its own exact formula.
+reference graph instead, so higher derivatives are those of the reference implementation (the
+diagonal KL layers' C++ node calls back into Python for it); the entropy layer's C++ node
+(``csrc/autograd_nodes.cpp``) differentiates its own exact formula.
 Calls that record no graph run the kernels without a node. Inside ``torch.func`` transforms and
 ``torch.compile`` the callers use the reference implementation directly.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from types import ModuleType
@@ -263,67 +265,27 @@ def _kl_diag_kernel(
     return outs
 
 
-class _KLDiagProjectionKernel(torch.autograd.Function):
-    """The diagonal KL projections of Sec. 3 on ``[rows, d]`` in the fused CPU kernels
-    (``csrc/kl_diag.cpp``; its math in ``csrc/kl_diag_math.md``). Gradients flow to the mean and
-    lam only (q, eps and beta are constants here: the callers check). The third output is the
-    kernel's per-row record (non-differentiable; the exact variants read it)."""
-
-    @staticmethod
-    def forward(
-        ctx,
-        mean,
-        lam,
-        q_mean,
-        q_std,
-        eps_rows,
-        eps,
-        beta_rows,
-        beta,
-        entropy,
-        q_name,
-        kernels,
-        reference,
-    ):
-        new_mean, new_std, big_e, saved = _kl_diag_kernel(
-            kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy, q_name
+def _kl_second_order(
+    reference: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]],
+    mean: Tensor,
+    lam: Tensor,
+    g_mean: Tensor,
+    g_std: Tensor,
+    need_mean: bool,
+    need_lam: bool,
+) -> tuple[Tensor | None, Tensor | None]:
+    """The KL node's backward where a graph of it is wanted (create_graph, e.g. TRPO's
+    Fisher-vector products): the vector-Jacobian product through ``reference(mean, lam)``,
+    itself differentiable, so that higher derivatives are the reference's."""
+    needs = (need_mean, need_lam)
+    wanted = [t for t, need in zip((mean, lam), needs, strict=True) if need]
+    with torch.enable_grad():
+        outs = reference(mean, lam)
+        grads = iter(
+            torch.autograd.grad(outs, wanted, (g_mean, g_std), create_graph=True, allow_unused=True)
         )
-        ctx.kernels, ctx.reference, ctx.entropy = kernels, reference, entropy
-        ctx.save_for_backward(mean, lam, q_mean, q_std, new_std, big_e, saved)
-        ctx.mark_non_differentiable(saved)
-        # no zero gradient for `saved` ([9, rows]; filling it cost a fifth of the backward)
-        ctx.set_materialize_grads(False)
-        return new_mean, new_std, saved
-
-    @staticmethod
-    def backward(ctx, g_mean: Tensor | None, g_std: Tensor | None, _g_saved: None):
-        mean, lam, q_mean, q_std, new_std, big_e, saved = ctx.saved_tensors
-        g_mean = torch.zeros_like(mean) if g_mean is None else g_mean
-        g_std = torch.zeros_like(new_std) if g_std is None else g_std
-        if torch.is_grad_enabled():  # create_graph: differentiate the reference graph
-            needs = ctx.needs_input_grad[:2]
-            wanted = [t for t, need in zip((mean, lam), needs, strict=True) if need]
-            with torch.enable_grad():
-                outs = ctx.reference(mean, lam)
-                grads = iter(
-                    torch.autograd.grad(
-                        outs, wanted, (g_mean, g_std), create_graph=True, allow_unused=True
-                    )
-                )
-            g_m, g_l = (next(grads) if need else None for need in ctx.needs_input_grad[:2])
-        else:
-            g_m, g_l = ctx.kernels.kl_diag_backward(
-                g_mean.contiguous(),
-                g_std.contiguous(),
-                mean,
-                q_mean,
-                q_std,
-                new_std,
-                big_e,
-                saved,
-                ctx.entropy,
-            )
-        return g_m, g_l, *([None] * 10)
+    g_m, g_l = (next(grads) if need else None for need in needs)
+    return g_m, g_l
 
 
 def kl_diag_projection_fast(
@@ -372,8 +334,17 @@ def kl_diag_projection_fast(
         return tuple(o.expand(*batch, d).reshape(-1, d) for o in outs)
 
     if torch.is_grad_enabled() and (mean.requires_grad or lam.requires_grad):
-        new_mean, new_std, saved = _KLDiagProjectionKernel.apply(
-            *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, q_name, kernels, flat_reference
+        # a C++ autograd node (csrc/autograd_nodes.cpp): a Python Function cost ~25 us per
+        # forward and backward, a quarter of a call at batch 100
+        new_mean, new_std, saved = kernels.kl_diag_node(
+            *flat,
+            _no_rows(mean.dtype) if eps_rows is None else eps_rows,
+            eps_f,
+            _no_rows(mean.dtype) if beta_rows is None else beta_rows,
+            beta_f,
+            entropy,
+            q_name,
+            functools.partial(_kl_second_order, flat_reference),
         )
     else:  # no graph to record: the kernel alone (an autograd.Function costs ~20 us per call)
         new_mean, new_std, _, saved = _kl_diag_kernel(

@@ -518,3 +518,19 @@ def test_a_bad_q_std_is_named_on_every_path(d, bad, kernels_on, monkeypatch):
         PF.entropy_kl_projection(mean, lam, q_mean, q_std, 0.1, 0.05)
     finally:
         set_validate_args(True)
+
+
+@pytest.mark.parametrize("use", ["mean", "std"])
+def test_kl_diag_node_with_one_output_used_matches_eager(use, monkeypatch):
+    # the C++ node gets no gradient for the unused output (it is not materialised as zeros)
+    (mean, lam, q_mean, q_std), _ = _kl_inputs(6, torch.float64, seed=7, rows=40)
+    grads = []
+    for on in (True, False):
+        monkeypatch.setattr(_kernels, "_ENABLED", on)
+        m, lm = mean.clone().requires_grad_(), lam.clone().requires_grad_()
+        new_mean, new_std = PF.entropy_kl_projection(m, lm, q_mean, q_std, 0.1, 0.05)
+        out = new_mean if use == "mean" else new_std
+        (out * torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view_as(out)).sum().backward()
+        grads.append((m.grad, lm.grad))
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b)

@@ -6,6 +6,10 @@ std::vector<at::Tensor> entropy_diag_forward(const at::Tensor&, const at::Tensor
                                              bool);
 at::Tensor entropy_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&);
 at::Tensor entropy_diag_node(const at::Tensor&, const at::Tensor&, double, double, bool);
+std::vector<at::Tensor> kl_diag_node(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                                     const at::Tensor&, const at::Tensor&, double,
+                                     const at::Tensor&, double, bool, std::optional<std::string>,
+                                     py::object);
 std::vector<at::Tensor> softmax_projection_forward(const at::Tensor&, const at::Tensor&, double,
                                                    double);
 at::Tensor softmax_projection_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&);
@@ -50,6 +54,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("kl_diag_forward", &kl_diag_forward,
         "Sec. 3 diagonal: (mean, lam, q_mean, q_std, eps rows or empty, eps, beta rows or empty, "
         "beta, entropy) -> (q_std > 0 and finite, [mean, std, E = exp(2 rho), saved [9, rows]])");
+  m.def("kl_diag_node", &kl_diag_node,
+        "kl_diag_forward as a C++ autograd node: (mean, lam, q_mean, q_std, eps rows or empty, "
+        "eps, beta rows or empty, beta, entropy, q name for errors or None, second_order) -> "
+        "[mean, std, saved [9, rows]]");
   m.def("kl_diag_backward", &kl_diag_backward,
         "(g_mean, g_std, mean, q_mean, q_std, new std, E, saved, entropy) -> (g_mean, g_lam)");
   m.def("exp_expm1", &exp_expm1_tensor, "(exp(t), expm1(t)) of a contiguous tensor (tests)");
