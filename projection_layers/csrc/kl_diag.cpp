@@ -305,54 +305,51 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
       const V r = L.row(SV + 3 * rows), c_den = L.row(SV + 4 * rows);
       const V c_num = L.row(SV + 5 * rows), c_mu = L.row(SV + 6 * rows);
       const V eta1 = L.row(SV + 7 * rows);
-      // B3: (m_bar, r_bar, t1_bar, shift) from the sums of B2
-      const auto b3 = [&](const V& r_mu, const V& r_q, const V& r_p, const V& sum_q,
-                          const V& sum_p) {
-        const V t1_bar = c_mu * r_mu;
-        const V zeta = half * (r_q + t1_bar * sum_q) - (eta * r) * t1_bar;
+      // B3: (m_bar, r_bar, shift) from t1_bar and B2's sums over q z and p z (z = y + t1_bar)
+      const auto b3 = [&](const V& t1_bar, const V& r_qz, const V& r_pz) {
+        const V zeta = half * r_qz - (eta * r) * t1_bar;
         const V den_bar = zero - zeta * c_den;
         const V e_bar = entropy ? zero - zeta * c_num : den_bar;
         const V m_bar = den_bar - t1_bar * (eta1 * eta1);
         const V r_bar = den_bar - eta * t1_bar;
         V shift = e_bar;
         if (entropy) {
-          const V sum_rho_bar = r_p + t1_bar * sum_p + r_bar * (dd + two * r);
+          const V sum_rho_bar = r_pz + r_bar * (dd + two * r);
           shift = select(s > zero, sum_rho_bar * inv_d, e_bar);
         }
-        return std::array<V, 4>{m_bar, r_bar, t1_bar, shift};
+        return std::array<V, 3>{m_bar, r_bar, shift};
       };
       if (L.natural()) {
-        // tiles (AVX-512): B1 and B4 on the tensor's own layout, per-row values spread to it;
-        // B2's row sums by gathers from scratch, in the same order as the transposed path
-        T *t_mu = L.buf(scratch, 0), *t_q = L.buf(scratch, 1), *t_p = L.buf(scratch, 2);
-        T *qq = L.buf(scratch, 3), *pp = L.buf(scratch, 4), *yy = L.buf(scratch, 5);
-        for (int64_t k = 0; k < d; ++k) {
+        // tiles (AVX-512): B1, B2's products and B4 on the tensor's own layout, per-row values
+        // spread to it; B2's row sums by gathers from scratch, in the transposed path's order
+        T *t_mu = L.buf(scratch, 0), *qq = L.buf(scratch, 1), *pp = L.buf(scratch, 2);
+        T* yy = L.buf(scratch, 3);
+        const auto row_sum = [&](const T* b) {
+          V acc = zero;
+          for (int64_t j = 0; j < d; ++j) acc = acc + L.gather_col(b, j);
+          return acc;
+        };
+        for (int64_t k = 0; k < d; ++k) {  // B1
           const auto [dj, big_e, y, p, q] =
               b1(V::loadu(L.natural_ptr(MU, k)), V::loadu(L.natural_ptr(QM, k)),
                  V::loadu(L.natural_ptr(QS, k)), V::loadu(L.natural_ptr(EX, k)),
                  V::loadu(L.natural_ptr(GS, k)), V::loadu(L.natural_ptr(NS, k)),
                  L.spread(on, k), L.spread(eta, k));
           (V::loadu(L.natural_ptr(GM, k)) * dj).store(t_mu + k * W);
-          (y * q).store(t_q + k * W);
-          (y * p).store(t_p + k * W);
           q.store(qq + k * W);
           p.store(pp + k * W);
           y.store(yy + k * W);
         }
-        V r_mu = zero, r_q = zero, r_p = zero, sum_q = zero, sum_p = zero;
-        for (int64_t j = 0; j < d; ++j) {
-          r_mu = r_mu + L.gather_col(t_mu, j);
-          r_q = r_q + L.gather_col(t_q, j);
-          r_p = r_p + L.gather_col(t_p, j);
-          sum_q = sum_q + L.gather_col(qq, j);
-          sum_p = sum_p + L.gather_col(pp, j);
+        const V t1_bar = c_mu * row_sum(t_mu);
+        for (int64_t k = 0; k < d; ++k) {  // B2: q z and p z
+          const V z = V::loadu(yy + k * W) + L.spread(t1_bar, k);
+          (V::loadu(qq + k * W) * z).store(qq + k * W);
+          (V::loadu(pp + k * W) * z).store(pp + k * W);
         }
-        const auto [m_bar, r_bar, t1_bar, shift] = b3(r_mu, r_q, r_p, sum_q, sum_p);
+        const auto [m_bar, r_bar, shift] = b3(t1_bar, row_sum(qq), row_sum(pp));
         for (int64_t k = 0; k < d; ++k) {  // B4
-          const V on_k = L.spread(on, k);
-          const V big_e = select(on_k, V::loadu(L.natural_ptr(EX, k)), one);
-          const V rho_bar = V::loadu(pp + k * W) * (V::loadu(yy + k * W) + L.spread(t1_bar, k)) +
-                            L.spread(r_bar, k) * big_e;
+          const V big_e = select(L.spread(on, k), V::loadu(L.natural_ptr(EX, k)), one);
+          const V rho_bar = V::loadu(pp + k * W) + L.spread(r_bar, k) * big_e;
           (rho_bar - L.spread(shift, k)).store(L.natural_ptr(OL, k));
           const V qs_k = V::loadu(L.natural_ptr(QS, k));
           const V dj = V::loadu(L.natural_ptr(MU, k)) - V::loadu(L.natural_ptr(QM, k));
@@ -372,26 +369,32 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
       L.load(QM, qm);
       L.load(QS, qs, T(1));
       L.load(NS, ns, T(1));
-      // B1, B2
-      V r_mu = zero, r_q = zero, r_p = zero, sum_q = zero, sum_p = zero;
+      // B1, and B2's first sum
+      V r_mu = zero;
       for (int64_t j = 0; j < L.cols(); ++j) {
         const auto [dj, big_e, y, p, q] = b1(L.col(mu, j), L.col(qm, j), L.col(qs, j),
                                              L.col(ex, j), L.col(gs, j), L.col(ns, j), on, eta);
         r_mu = r_mu + L.keep(j, L.col(gm, j) * dj, T(0));
-        r_q = r_q + L.keep(j, y * q, T(0));
-        r_p = r_p + L.keep(j, y * p, T(0));
-        sum_q = sum_q + L.keep(j, q, T(0));
-        sum_p = sum_p + L.keep(j, p, T(0));
         L.set_col(mu, j, dj);     // mu now holds delta
         L.set_col(ex, j, big_e);  // E, 1 on inactive rows
         L.set_col(gs, j, y);      // g_std now holds y
         L.set_col(ns, j, p);      // new_std now holds p
+        L.set_col(qm, j, q);      // q_mean now holds q
       }
-      const auto [m_bar, r_bar, t1_bar, shift] =
-          b3(L.sum(r_mu), L.sum(r_q), L.sum(r_p), L.sum(sum_q), L.sum(sum_p));
+      const V t1_bar = c_mu * L.sum(r_mu);
+      // B2: q z and p z (z = y + t1_bar)
+      V r_qz = zero, r_pz = zero;
+      for (int64_t j = 0; j < L.cols(); ++j) {
+        const V z = L.col(gs, j) + t1_bar;
+        const V pz = L.col(ns, j) * z;
+        r_qz = r_qz + L.keep(j, L.col(qm, j) * z, T(0));
+        r_pz = r_pz + L.keep(j, pz, T(0));
+        L.set_col(ns, j, pz);  // new_std now holds p z
+      }
+      const auto [m_bar, r_bar, shift] = b3(t1_bar, L.sum(r_qz), L.sum(r_pz));
       // B4
       for (int64_t j = 0; j < L.cols(); ++j) {
-        const V rho_bar = L.col(ns, j) * (L.col(gs, j) + t1_bar) + r_bar * L.col(ex, j);
+        const V rho_bar = L.col(ns, j) + r_bar * L.col(ex, j);
         L.set_col(ex, j, rho_bar - shift);
         const V qsj = L.col(qs, j);
         L.set_col(mu, j, eta1 * L.col(gm, j) + m_bar * ((L.col(mu, j) / qsj) / qsj));

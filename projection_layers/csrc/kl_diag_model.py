@@ -137,26 +137,25 @@ def _backward(
     eta_c = eta.unsqueeze(-1)
     p = torch.where(act, (eta_c * big_e) * v, 1.0)  # 0.5 d log_mix / d rho, in [0, 1]
     q = (eta_c * x) * v  # eta d log_mix / d eta = 1 - 1/mix (0 on inactive rows)
-    # B2: 5 reductions
-    r_mu = (g_mean * delta).sum(-1)
-    r_q = (y * q).sum(-1)
-    r_p = (y * p).sum(-1)
-    sum_q = q.sum(-1)
-    sum_p = p.sum(-1)
+    # B2: 3 reductions (t1_bar first: the other two take it), z = y + t1_bar
+    t1_bar = saved["c_mu"] * (g_mean * delta).sum(-1)
+    z = y + t1_bar.unsqueeze(-1)
+    pz = p * z
+    r_qz = (q * z).sum(-1)
+    r_pz = pz.sum(-1)
     # B3: per-row adjoint chain
-    t1_bar = saved["c_mu"] * r_mu
-    zeta = 0.5 * (r_q + t1_bar * sum_q) - (eta * r) * t1_bar  # d / d log(eta2)
+    zeta = 0.5 * r_qz - (eta * r) * t1_bar  # d / d log(eta2)
     den_bar = -zeta * saved["c_den"]
     e_bar = -zeta * saved["c_num"] if entropy else den_bar
     m_bar = den_bar - t1_bar * (eta1 * eta1)
     r_bar = den_bar - eta * t1_bar
     if entropy:
-        sum_rho_bar = r_p + t1_bar * sum_p + r_bar * (d + 2.0 * r)
+        sum_rho_bar = r_pz + r_bar * (d + 2.0 * r)
         shift = torch.where(s > 0, sum_rho_bar / d, e_bar)
     else:
         shift = e_bar
     # B4: elementwise gradients
-    rho_bar = p * (y + t1_bar.unsqueeze(-1)) + r_bar.unsqueeze(-1) * big_e
+    rho_bar = pz + r_bar.unsqueeze(-1) * big_e
     g_lam = rho_bar - shift.unsqueeze(-1)
     w_over_q = (delta / q_std) / q_std  # dm / d mean, without forming q_std^2
     g_mu = eta1.unsqueeze(-1) * g_mean + m_bar.unsqueeze(-1) * w_over_q
