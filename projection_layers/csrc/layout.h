@@ -93,6 +93,7 @@ struct TileLayout {
   const T* natural_ptr(const T* X, int64_t k) const { return X + r0 * d + k * W; }
   T* natural_ptr(T* X, int64_t k) const { return X + r0 * d + k * W; }
   V spread(const V& per_row, int64_t k) const {
+    if (d == 1) return per_row;  // lane l is row l
 #if defined(CPU_CAPABILITY_AVX512)
     const __m512i index = _mm512_loadu_si512(spread_index + k * W);
     if constexpr (sizeof(T) == 4) {
@@ -106,6 +107,7 @@ struct TileLayout {
   }
   // the tile's column j from W row-major rows of d at b (a gather; b may be scratch)
   V gather_col(const T* b, int64_t j) const {
+    if (d == 1) return V::loadu(b);
     using I = at::vec::int_same_size_t<T>;
     const auto index = Vectorized<I>::arange(0, static_cast<I>(d));
     return at::vec::gather<sizeof(T)>(b + j, index);
@@ -320,7 +322,7 @@ struct TileTables {
   void attach(TileLayout<T>& L) const {
     if (store_index.empty()) return;
     L.store_index = store_index.data();
-    if (L.d > 1) L.spread_index = spread_index.data();
+    L.spread_index = spread_index.data();
   }
 };
 

@@ -84,7 +84,7 @@ inline void exp_expm1(const at::vec::Vectorized<T>& t, at::vec::Vectorized<T>& e
 // and k ln 2 in two parts. log(0) = -inf, log(inf) = inf, log(x < 0) = log(NaN) = NaN. Other
 // instruction sets use at::vec's log. (Cephes' division-free polynomial measured 3x slower here.)
 template <typename T>
-inline at::vec::Vectorized<T> fast_log(const at::vec::Vectorized<T>& x) {
+inline __attribute__((always_inline)) at::vec::Vectorized<T> fast_log(const at::vec::Vectorized<T>& x) {
 #if defined(CPU_CAPABILITY_AVX512)
   using V = at::vec::Vectorized<T>;
   constexpr bool kFloat = sizeof(T) == 4;
