@@ -9,6 +9,14 @@
 
 namespace projection_layers {
 
+// Forced inlining (fast_log): left to itself GCC calls it out of line from the KL forward, and
+// a call spills every live vector register around it
+#if defined(__GNUC__)
+#define PL_ALWAYS_INLINE inline __attribute__((always_inline))
+#else
+#define PL_ALWAYS_INLINE inline
+#endif
+
 // 1/k! for k = 0..N (computed in double: 13! is exact there), Taylor coefficients of exp
 template <typename T, int N>
 constexpr std::array<T, N + 1> inverse_factorials() {
@@ -84,7 +92,7 @@ inline void exp_expm1(const at::vec::Vectorized<T>& t, at::vec::Vectorized<T>& e
 // and k ln 2 in two parts. log(0) = -inf, log(inf) = inf, log(x < 0) = log(NaN) = NaN. Other
 // instruction sets use at::vec's log. (Cephes' division-free polynomial measured 3x slower here.)
 template <typename T>
-inline __attribute__((always_inline)) at::vec::Vectorized<T> fast_log(const at::vec::Vectorized<T>& x) {
+PL_ALWAYS_INLINE at::vec::Vectorized<T> fast_log(const at::vec::Vectorized<T>& x) {
 #if defined(CPU_CAPABILITY_AVX512)
   using V = at::vec::Vectorized<T>;
   constexpr bool kFloat = sizeof(T) == 4;
