@@ -10,7 +10,10 @@ For every layer, batch size and dimension this times one forward and backward pa
 with the same downstream loss (a fixed random linear functional of the outputs), interleaved and
 repeated, and prints the ratios ``proj/plain`` and ``proj/copy`` of the per-round minima. In the
 ``... exact`` rows ``proj`` is the ``exact=True`` variant and ``plain`` the closed form, so
-``proj/plain`` is the cost of exact over closed form. Run:
+``proj/plain`` is the cost of exact over closed form. In the ``E+KL diag floor`` rows ``proj`` is
+not a projection but :func:`_kl_traffic_floor`: native autograd ops that move no more memory than
+any fused diagonal KL layer must (it reads mean, lam, q's mean and std), with next to no
+arithmetic; its ``proj/plain`` bounds from below what a KL layer can reach here. Run:
 
     python -m experiments.bench_layers            # full table (a few minutes on 2 cores)
     python -m experiments.bench_layers --quick    # batch 1e2 and 1e4 only
@@ -69,6 +72,16 @@ def _plain_tril(param: torch.Tensor) -> torch.Tensor:
     return torch.tril(param, -1) + torch.diag_embed(torch.diagonal(param, dim1=-2, dim2=-1).exp())
 
 
+def _kl_traffic_floor(
+    mean: torch.Tensor, lam: torch.Tensor, q_mean: torch.Tensor, q_std: torch.Tensor
+) -> Tensors:
+    """Two native ops with at most the tensor traffic of a fused diagonal KL layer: forward reads
+    the four inputs (q_std twice) and writes two ``[rows, d]`` outputs, backward reads the two
+    upstream gradients and q_std and writes two gradients (a KL layer's backward also needs
+    the mean, q's mean and its output std, and its forward an entropy shift: more, not less)."""
+    return torch.addcmul(q_mean, mean, q_std), lam * q_std
+
+
 def _min_entropy(d: int) -> float:
     return 0.5 * d * PF.LOG_2PI_E  # the entropy of N(0, I): active for about half of the inputs
 
@@ -108,6 +121,13 @@ CASES: list[Case] = [
         lambda batch, n, gen: (torch.randn(batch, max(n, 2), generator=gen) * 3,),
         lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1])),),
         lambda z: (torch.log_softmax(z, -1),),
+    ),
+    Case(
+        "E+KL diag floor",
+        False,
+        _gauss_inputs(False, True),
+        _kl_traffic_floor,
+        lambda m, lam, qm, qs: (m, lam.exp()),
     ),
     Case(
         "E+KL diag exact",
