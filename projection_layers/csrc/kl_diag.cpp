@@ -10,6 +10,7 @@
 #include <cmath>
 #include <limits>
 #include <tuple>
+#include <type_traits>
 
 #include "layout.h"
 #include "vmath.h"
@@ -111,83 +112,117 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
       return std::array<bool, 3>{none_on, lanes_off != 0, direct};
     };
     constexpr int64_t W = lanes<T>();
-    for_each_row_block<T>(rows, d, 8, [&](auto& L, T* scratch) {
-      const V eps = eps_per_row ? L.row(EPS) : eps_all;
-      const V beta = beta_per_row ? L.row(BETA) : beta_all;
-      if (L.natural()) {
-        // tiles (AVX-512): elementwise steps on the tensor's own layout (no transposes), per-row
-        // values spread to it, row sums by gathers from scratch in the transposed path's order
-        T *t_a = L.buf(scratch, 0), *t_w = L.buf(scratch, 1), *t_x = L.buf(scratch, 2);
-        T* t_l = L.buf(scratch, 3);
-        const auto nat = [&](const T* X, int64_t k) { return V::loadu(L.natural_ptr(X, k)); };
-        const auto row_sum = [&](const T* b) {
-          V acc = zero;
-          for (int64_t j = 0; j < d; ++j) acc = acc + L.gather_col(b, j);
-          return acc;
-        };
-        bool ok = true;
-        for (int64_t k = 0; k < d; ++k) {  // F1
-          const V qs = nat(QS, k);
+    // The tile layout's natural path (AVX-512, full tiles): elementwise steps on the tensor's
+    // own layout (no transposes), per-row values spread to it, row sums by gathers from scratch
+    // in the transposed path's order. Its steps run over a group of tiles at once (nat_steps),
+    // so that one tile's chain of gathers, divisions and square roots overlaps the next's.
+    struct Nat {
+      V eps, beta, m, s, e, hi, lo, r, e2, move, ratio_ok, eta1;
+      Eta k4;
+      std::array<bool, 3> path;  // none_on, any_off, direct
+    };
+    const auto nat_steps = [&](TileLayout<T>* Ls, T** sc, int n) {
+      std::array<Nat, kGroup> st;
+      const auto nat = [](const TileLayout<T>& L, const T* X, int64_t k) {
+        return V::loadu(L.natural_ptr(X, k));
+      };
+      const auto row_sum = [&](const TileLayout<T>& L, const T* b) {
+        V acc = zero;
+        for (int64_t j = 0; j < d; ++j) acc = acc + L.gather_col(b, j);
+        return acc;
+      };
+      bool ok = true;
+      for (int g = 0; g < n; ++g) {  // F1
+        const auto& L = Ls[g];
+        T *t_a = L.buf(sc[g], 0), *t_w = L.buf(sc[g], 1);
+        for (int64_t k = 0; k < d; ++k) {
+          const V qs = nat(L, QS, k);
           ok = ok && q_valid(qs);
-          const V w = (nat(MU, k) - nat(QM, k)) / qs;
-          (nat(LAM, k) - fast_log(qs)).store(t_a + k * W);
+          const V w = (nat(L, MU, k) - nat(L, QM, k)) / qs;
+          (nat(L, LAM, k) - fast_log(qs)).store(t_a + k * W);
           (w * w).store(t_w + k * W);
         }
-        if (!ok) q_ok.store(false, std::memory_order_relaxed);
-        const V m = half * row_sum(t_w);
-        const auto [s, e] = f2(row_sum(t_a), beta);
-        V hi = zero, lo = zero;
-        for (int64_t k = 0; k < d; ++k) {  // F3
-          const V rk = V::loadu(t_a + k * W) + L.spread(s, k);
+      }
+      if (!ok) q_ok.store(false, std::memory_order_relaxed);
+      for (int g = 0; g < n; ++g) {  // F2, F3
+        const auto& L = Ls[g];
+        Nat& t = st[g];
+        T *t_a = L.buf(sc[g], 0), *t_x = L.buf(sc[g], 2);
+        t.eps = eps_per_row ? L.row(EPS) : eps_all;
+        t.beta = beta_per_row ? L.row(BETA) : beta_all;
+        t.m = half * row_sum(L, L.buf(sc[g], 1));
+        const auto [s_, e_] = f2(row_sum(L, t_a), t.beta);
+        t.s = s_;
+        t.e = e_;
+        t.hi = zero;
+        t.lo = zero;
+        for (int64_t k = 0; k < d; ++k) {
+          const V rk = V::loadu(t_a + k * W) + L.spread(t.s, k);
           rk.store(t_a + k * W);  // t_a now holds rho
           V ek, xk;
           exp_expm1(two * rk, ek, xk);
           ek.store(L.natural_ptr(EX, k));
           xk.store(t_x + k * W);
-          hi = at::vec::maximum(hi, rk);
-          lo = at::vec::minimum(lo, rk);
+          t.hi = at::vec::maximum(t.hi, rk);
+          t.lo = at::vec::minimum(t.lo, rk);
         }
-        const V r = half * row_sum(t_x);
-        const Eta k4 = f4(m, r, e, eps);
-        const auto [none_on, any_off, direct] = f5_path(k4.on, hi, lo);
-        V e2 = zero;
+      }
+      for (int g = 0; g < n; ++g) {  // F4, F5
+        const auto& L = Ls[g];
+        Nat& t = st[g];
+        t.r = half * row_sum(L, L.buf(sc[g], 2));
+        t.k4 = f4(t.m, t.r, t.e, t.eps);
+        t.path = f5_path(t.k4.on, t.hi, t.lo);
+        const auto [none_on, any_off, direct] = t.path;
+        t.e2 = zero;
         if (none_on) {
           for (int64_t k = 0; k < d; ++k)
-            fast_exp(nat(LAM, k) + L.spread(s, k)).store(L.natural_ptr(NS, k));
-        } else {
-          const V keep = one - k4.eta;
-          const V log_keep = direct ? zero : (zero - k4.eta).log1p();
-          const V log_eta = direct ? zero : k4.eta.log();
-          for (int64_t k = 0; k < d; ++k) {  // F5
-            const V on_k = L.spread(k4.on, k), eta_k = L.spread(k4.eta, k);
-            V out, log_mix;
-            if (direct) {
-              const V mix = at::vec::fmadd(eta_k, nat(EX, k), L.spread(keep, k));
-              out = nat(QS, k) * mix.sqrt();
-              if (any_off) out = select(on_k, out, fast_exp(nat(LAM, k) + L.spread(s, k)));
-              log_mix = fast_log(mix);
-            } else {
-              const V lk = L.spread(log_keep, k);
-              const V b = L.spread(log_eta, k) + two * V::loadu(t_a + k * W);
-              const V t = (zero - (lk - b).abs()).exp();
-              log_mix = at::vec::maximum(lk, b) + t.log1p();
-              const V lq = fast_log(nat(QS, k));
-              out = select(on_k, lq + half * log_mix, nat(LAM, k) + L.spread(s, k)).exp();
-            }
-            out.store(L.natural_ptr(NS, k));
-            select(on_k, log_mix, zero).store(t_l + k * W);
-          }
-          e2 = zero - half * row_sum(t_l);
+            fast_exp(nat(L, LAM, k) + L.spread(t.s, k)).store(L.natural_ptr(NS, k));
+          continue;
         }
-        const auto [move, ratio_ok, eta1] = f6(k4, m, r, e2, eps);
-        for (int64_t k = 0; k < d; ++k) {  // F6, the mean
-          const V mu = nat(MU, k), qm = nat(QM, k);
+        T *t_a = L.buf(sc[g], 0), *t_l = L.buf(sc[g], 3);
+        const V keep = one - t.k4.eta;
+        const V log_keep = direct ? zero : (zero - t.k4.eta).log1p();
+        const V log_eta = direct ? zero : t.k4.eta.log();
+        for (int64_t k = 0; k < d; ++k) {
+          const V on_k = L.spread(t.k4.on, k), eta_k = L.spread(t.k4.eta, k);
+          V out, log_mix;
+          if (direct) {
+            const V mix = at::vec::fmadd(eta_k, nat(L, EX, k), L.spread(keep, k));
+            out = nat(L, QS, k) * mix.sqrt();
+            if (any_off) out = select(on_k, out, fast_exp(nat(L, LAM, k) + L.spread(t.s, k)));
+            log_mix = fast_log(mix);
+          } else {
+            const V lk = L.spread(log_keep, k);
+            const V b = L.spread(log_eta, k) + two * V::loadu(t_a + k * W);
+            const V tt = (zero - (lk - b).abs()).exp();
+            log_mix = at::vec::maximum(lk, b) + tt.log1p();
+            const V lq = fast_log(nat(L, QS, k));
+            out = select(on_k, lq + half * log_mix, nat(L, LAM, k) + L.spread(t.s, k)).exp();
+          }
+          out.store(L.natural_ptr(NS, k));
+          select(on_k, log_mix, zero).store(t_l + k * W);
+        }
+      }
+      for (int g = 0; g < n; ++g) {  // F6
+        const auto& L = Ls[g];
+        Nat& t = st[g];
+        if (!t.path[0]) t.e2 = zero - half * row_sum(L, L.buf(sc[g], 3));
+        const auto [move, ratio_ok, eta1] = f6(t.k4, t.m, t.r, t.e2, t.eps);
+        for (int64_t k = 0; k < d; ++k) {  // the mean
+          const V mu = nat(L, MU, k), qm = nat(L, QM, k);
           select(L.spread(move, k), qm + L.spread(eta1, k) * (mu - qm), mu)
               .store(L.natural_ptr(NM, k));
         }
-        record(L, k4, s, m, r, move, ratio_ok, eta1);
-        return;
+        record(L, t.k4, t.s, t.m, t.r, move, ratio_ok, eta1);
       }
+    };
+    const auto one_block = [&](auto& L, T* scratch) {
+      if constexpr (std::is_same_v<std::decay_t<decltype(L)>, TileLayout<T>>) {
+        if (L.natural()) return nat_steps(&L, &scratch, 1);
+      }
+      const V eps = eps_per_row ? L.row(EPS) : eps_all;
+      const V beta = beta_per_row ? L.row(BETA) : beta_all;
       T *mu = L.buf(scratch, 0), *lm = L.buf(scratch, 1), *qm = L.buf(scratch, 2);
       T *qs = L.buf(scratch, 3), *lq = L.buf(scratch, 4), *dl = L.buf(scratch, 5);
       T *rho = L.buf(scratch, 6), *ex = L.buf(scratch, 7);
@@ -265,6 +300,15 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
       L.store(lq, NS);
       L.store(ex, EX);
       record(L, k4, s, m, r, move, ratio_ok, eta1);
+    };
+    for_each_row_group<T>(rows, d, 8, kRowModeMinD<T>, [&](auto* Ls, T** sc, int n) {
+      using Layout = std::remove_reference_t<decltype(*Ls)>;
+      if constexpr (std::is_same_v<Layout, TileLayout<T>>) {
+        bool all_natural = true;
+        for (int g = 0; g < n; ++g) all_natural = all_natural && Ls[g].natural();
+        if (all_natural) return nat_steps(Ls, sc, n);
+      }
+      for (int g = 0; g < n; ++g) one_block(Ls[g], sc[g]);
     });
   });
   return {q_ok.load(), {new_mean, new_std, big_e, saved}};
