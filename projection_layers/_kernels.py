@@ -21,7 +21,7 @@ from types import ModuleType
 
 import torch
 
-SOURCES = (  # and the headers layout.h, vmath.h
+SOURCES = (  # and the headers kernels.h, layout.h, vmath.h
     "module.cpp",
     "entropy_diag.cpp",
     "softmax.cpp",

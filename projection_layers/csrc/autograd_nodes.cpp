@@ -4,20 +4,10 @@
 
 #include <optional>
 #include <string>
-#include <tuple>
+
+#include "kernels.h"
 
 namespace projection_layers {
-
-std::vector<at::Tensor> entropy_diag_forward(const at::Tensor&, const at::Tensor&, double, double,
-                                             bool);
-at::Tensor entropy_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&);
-std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(const at::Tensor&, const at::Tensor&,
-                                                          const at::Tensor&, const at::Tensor&,
-                                                          const at::Tensor&, double,
-                                                          const at::Tensor&, double, bool);
-std::vector<at::Tensor> kl_diag_backward(const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                         const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                                         const at::Tensor&, const at::Tensor&, bool);
 
 namespace {
 
