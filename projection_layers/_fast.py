@@ -249,17 +249,12 @@ def entropy_projection_diag_fast(
     return std if flat is lam else std.reshape(*batch, d)
 
 
-def _kl_diag_kernel(
-    kernels, mean, lam, q_mean, q_std, eps_rows, eps, beta_rows, beta, entropy, q_name
-):
-    """``kl_diag_forward`` on ``[rows, d]``: (new mean, new std, E = exp(2 rho), saved [9, rows])
-    (the per-row record of ``csrc/kl_diag.cpp``). Raises ``ValueError`` naming ``q_name`` where
-    q_std is not positive and finite (the kernel checks it as it reads it; None: no check)."""
-    e_rows = _no_rows(mean.dtype) if eps_rows is None else eps_rows
-    b_rows = _no_rows(mean.dtype) if beta_rows is None else beta_rows
-    q_ok, outs = kernels.kl_diag_forward(
-        mean, lam, q_mean, q_std, e_rows, eps, b_rows, beta, entropy
-    )
+def _kl_diag_kernel(kernels, args: tuple, q_std: Tensor, q_name: str | None) -> list[Tensor]:
+    """``kl_diag_forward(*args)`` on ``[rows, d]``: (new mean, new std, E = exp(2 rho), saved
+    [9, rows]) (the per-row record of ``csrc/kl_diag.cpp``). Raises ``ValueError`` naming
+    ``q_name`` where q_std is not positive and finite (the kernel checks it as it reads it;
+    None: no check)."""
+    q_ok, outs = kernels.kl_diag_forward(*args)
     if not q_ok and q_name is not None:
         raise_bad_diagonal(q_name, q_std)
     return outs
@@ -333,23 +328,23 @@ def kl_diag_projection_fast(
         outs = reference(m.reshape(*batch, d), lm.reshape(*batch, d))
         return tuple(o.expand(*batch, d).reshape(-1, d) for o in outs)
 
+    no_rows = _no_rows(mean.dtype)  # a kernel's "use the scalar bound"
+    args = (
+        *flat,
+        no_rows if eps_rows is None else eps_rows,
+        eps_f,
+        no_rows if beta_rows is None else beta_rows,
+        beta_f,
+        entropy,
+    )
     if torch.is_grad_enabled() and (mean.requires_grad or lam.requires_grad):
         # a C++ autograd node (csrc/autograd_nodes.cpp): a Python Function cost ~25 us per
         # forward and backward, a quarter of a call at batch 100
         new_mean, new_std, saved = kernels.kl_diag_node(
-            *flat,
-            _no_rows(mean.dtype) if eps_rows is None else eps_rows,
-            eps_f,
-            _no_rows(mean.dtype) if beta_rows is None else beta_rows,
-            beta_f,
-            entropy,
-            q_name,
-            functools.partial(_kl_second_order, flat_reference),
+            *args, q_name, functools.partial(_kl_second_order, flat_reference)
         )
     else:  # no graph to record: the kernel alone (an autograd.Function costs ~20 us per call)
-        new_mean, new_std, _, saved = _kl_diag_kernel(
-            kernels, *flat, eps_rows, eps_f, beta_rows, beta_f, entropy, q_name
-        )
+        new_mean, new_std, _, saved = _kl_diag_kernel(kernels, args, flat[3], q_name)
     if refine is not None:
         # rows where the KL bound is active and the mean kept: the closed form lands inside there
         inside = (saved[0] > 0) & (saved[8] == 0)

@@ -117,10 +117,6 @@ at::Tensor entropy_diag_node(const at::Tensor& lam, const at::Tensor& bound_rows
   return EntropyDiagNode::apply(lam, bound_rows, bound, offset, equality);
 }
 
-}  // namespace projection_layers
-
-namespace projection_layers {
-
 std::vector<at::Tensor> kl_diag_node(const at::Tensor& mean, const at::Tensor& lam,
                                      const at::Tensor& q_mean, const at::Tensor& q_std,
                                      const at::Tensor& eps_rows, double eps,

@@ -65,9 +65,7 @@ at::Tensor entropy_diag_backward(const at::Tensor& grad, const at::Tensor& std_o
       if (L.natural()) {  // v on the tensor's layout, its row sums by gathers from scratch
         for (int64_t k = 0; k < d; ++k)
           (V::loadu(L.natural_ptr(G, k)) * V::loadu(L.natural_ptr(S, k))).store(g + k * W);
-        V sum(0);
-        for (int64_t j = 0; j < d; ++j) sum = sum + L.gather_col(g, j);
-        const V mean = sum * inv_d * L.row(A);
+        const V mean = L.sum_cols(g) * inv_d * L.row(A);
         for (int64_t k = 0; k < d; ++k)
           (V::loadu(g + k * W) - L.spread(mean, k)).store(L.natural_ptr(O, k));
         return;

@@ -126,11 +126,6 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
       const auto nat = [](const TileLayout<T>& L, const T* X, int64_t k) {
         return V::loadu(L.natural_ptr(X, k));
       };
-      const auto row_sum = [&](const TileLayout<T>& L, const T* b) {
-        V acc = zero;
-        for (int64_t j = 0; j < d; ++j) acc = acc + L.gather_col(b, j);
-        return acc;
-      };
       bool ok = true;
       for (int g = 0; g < n; ++g) {  // F1
         const auto& L = Ls[g];
@@ -150,8 +145,8 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
         T *t_a = L.buf(sc[g], 0), *t_x = L.buf(sc[g], 2);
         t.eps = eps_per_row ? L.row(EPS) : eps_all;
         t.beta = beta_per_row ? L.row(BETA) : beta_all;
-        t.m = half * row_sum(L, L.buf(sc[g], 1));
-        const auto [s_, e_] = f2(row_sum(L, t_a), t.beta);
+        t.m = half * L.sum_cols(L.buf(sc[g], 1));
+        const auto [s_, e_] = f2(L.sum_cols(t_a), t.beta);
         t.s = s_;
         t.e = e_;
         t.hi = zero;
@@ -170,7 +165,7 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
       for (int g = 0; g < n; ++g) {  // F4, F5
         const auto& L = Ls[g];
         Nat& t = st[g];
-        t.r = half * row_sum(L, L.buf(sc[g], 2));
+        t.r = half * L.sum_cols(L.buf(sc[g], 2));
         t.k4 = f4(t.m, t.r, t.e, t.eps);
         t.path = f5_path(t.k4.on, t.hi, t.lo);
         const auto [none_on, any_off, direct] = t.path;
@@ -207,7 +202,7 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
       for (int g = 0; g < n; ++g) {  // F6
         const auto& L = Ls[g];
         Nat& t = st[g];
-        if (!t.path[0]) t.e2 = zero - half * row_sum(L, L.buf(sc[g], 3));
+        if (!t.path[0]) t.e2 = zero - half * L.sum_cols(L.buf(sc[g], 3));
         const auto [move, ratio_ok, eta1] = f6(t.k4, t.m, t.r, t.e2, t.eps);
         for (int64_t k = 0; k < d; ++k) {  // the mean
           const V mu = nat(L, MU, k), qm = nat(L, QM, k);
@@ -368,11 +363,6 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
         // spread to it; B2's row sums by gathers from scratch, in the transposed path's order
         T *t_mu = L.buf(scratch, 0), *qq = L.buf(scratch, 1), *pp = L.buf(scratch, 2);
         T* yy = L.buf(scratch, 3);
-        const auto row_sum = [&](const T* b) {
-          V acc = zero;
-          for (int64_t j = 0; j < d; ++j) acc = acc + L.gather_col(b, j);
-          return acc;
-        };
         for (int64_t k = 0; k < d; ++k) {  // B1
           const auto [dj, big_e, y, p, q] =
               b1(V::loadu(L.natural_ptr(MU, k)), V::loadu(L.natural_ptr(QM, k)),
@@ -384,13 +374,13 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
           p.store(pp + k * W);
           y.store(yy + k * W);
         }
-        const V t1_bar = c_mu * row_sum(t_mu);
+        const V t1_bar = c_mu * L.sum_cols(t_mu);
         for (int64_t k = 0; k < d; ++k) {  // B2: q z and p z
           const V z = V::loadu(yy + k * W) + L.spread(t1_bar, k);
           (V::loadu(qq + k * W) * z).store(qq + k * W);
           (V::loadu(pp + k * W) * z).store(pp + k * W);
         }
-        const auto [m_bar, r_bar, shift] = b3(t1_bar, row_sum(qq), row_sum(pp));
+        const auto [m_bar, r_bar, shift] = b3(t1_bar, L.sum_cols(qq), L.sum_cols(pp));
         for (int64_t k = 0; k < d; ++k) {  // B4
           const V big_e = select(L.spread(on, k), V::loadu(L.natural_ptr(EX, k)), one);
           const V rho_bar = V::loadu(pp + k * W) + L.spread(r_bar, k) * big_e;

@@ -113,6 +113,14 @@ struct TileLayout {
     return at::vec::gather<sizeof(T)>(b + j, index);
   }
 
+  // per-row sums of the tile's W row-major rows of d at b (scratch): column by column, in the
+  // order of the transposed path's sums
+  V sum_cols(const T* b) const {
+    V acc(T(0));
+    for (int64_t j = 0; j < d; ++j) acc = acc + gather_col(b, j);
+    return acc;
+  }
+
   int64_t cols() const { return d; }
   T* buf(T* scratch, int k) const { return scratch + k * d * W; }
   V col(const T* b, int64_t j) const { return V::loadu(b + j * W); }
@@ -271,6 +279,7 @@ struct RowLayout {
   T* natural_ptr(T* X, int64_t) const { return X; }
   V spread(const V& v, int64_t) const { return v; }
   V gather_col(const T* b, int64_t) const { return V::loadu(b); }
+  V sum_cols(const T* b) const { return V::loadu(b); }
   void put_row(const V& v, T* x) const {
     alignas(64) T tmp[W];
     v.store(tmp);
