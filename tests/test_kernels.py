@@ -491,7 +491,8 @@ def test_the_kernels_log_is_within_1_ulp(dtype):
     torch.testing.assert_close(_kernels._load().fast_log(special), special.log(), equal_nan=True)
 
 
-@pytest.mark.parametrize("d", [1, 3, 70])  # a tile of one column, natural tiles, row mode
+# a tile of one column; natural tiles; row mode for float64 (and float32's backward); row mode
+@pytest.mark.parametrize("d", [1, 3, 70, 130])
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
 @pytest.mark.parametrize("kernels_on", [True, False])
 def test_a_bad_q_std_is_named_on_every_path(d, bad, kernels_on, monkeypatch):

@@ -26,6 +26,21 @@ constexpr int kSaved = 9;
 // smallest normal is about +-87.3 for float, +-708 for double)
 template <typename T>
 constexpr T kSafeHalfExp = sizeof(T) == 4 ? T(40) : T(350);
+
+// The forward takes row mode from this row length on: 8W for float32 with AVX-512 (natural
+// tiles), not the 4W of the other kernels. Its per-row steps (F4's division, F6's division and
+// square root, the record's three divisions) fill all W lanes in a tile but one in row mode.
+// Measured at 10,000 rows, forward in tiles vs row mode (us): d = 64 1721 vs 2586 and 1908 vs
+// 2670, d = 96 2771 vs 3528; from d = 128 to 256 within noise of each other. float64 (W = 8)
+// tiles were 5-18% slower at d = 32 to 128. The backward keeps 4W (tiles were 17-28% slower
+// for it at d = 64 to 96 float32).
+template <typename T>
+constexpr int64_t kForwardRowModeMinD =
+#if defined(CPU_CAPABILITY_AVX512)
+    sizeof(T) == 4 ? 2 * kRowModeMinD<T> : kRowModeMinD<T>;
+#else
+    kRowModeMinD<T>;
+#endif
 }  // namespace
 
 // mean, lam, q_mean, q_std: [rows, d]; eps_rows/beta_rows: [rows] or empty (then the scalars).
@@ -296,7 +311,7 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
       L.store(ex, EX);
       record(L, k4, s, m, r, move, ratio_ok, eta1);
     };
-    for_each_row_group<T>(rows, d, 8, kRowModeMinD<T>, [&](auto* Ls, T** sc, int n) {
+    for_each_row_group<T>(rows, d, 8, kForwardRowModeMinD<T>, [&](auto* Ls, T** sc, int n) {
       using Layout = std::remove_reference_t<decltype(*Ls)>;
       if constexpr (std::is_same_v<Layout, TileLayout<T>>) {
         bool all_natural = true;
