@@ -62,7 +62,7 @@ at::Tensor entropy_diag_backward(const at::Tensor& grad, const at::Tensor& std_o
     for_each_row_block<T>(rows, d, 2, [&](auto& L, T* scratch) {
       T* g = L.buf(scratch, 0);
       T* s = L.buf(scratch, 1);
-      if (L.natural()) {  // v on the tensor's layout, its row sums by gathers from scratch
+      if (L.natural()) {  // v on the tensor's layout, its row sums from scratch (sum_cols)
         for (int64_t k = 0; k < d; ++k)
           (V::loadu(L.natural_ptr(G, k)) * V::loadu(L.natural_ptr(S, k))).store(g + k * W);
         const V mean = L.sum_cols(g) * inv_d * L.row(A);

@@ -128,8 +128,8 @@ std::tuple<bool, std::vector<at::Tensor>> kl_diag_forward(
     };
     constexpr int64_t W = lanes<T>();
     // The tile layout's natural path (AVX-512, full tiles): elementwise steps on the tensor's
-    // own layout (no transposes), per-row values spread to it, row sums by gathers from scratch
-    // in the transposed path's order. Its steps run over a group of tiles at once (nat_steps),
+    // own layout (no transposes), per-row values spread to it, row sums from scratch
+    // (TileLayout::sum_cols). Its steps run over a group of tiles at once (nat_steps),
     // so that one tile's chain of gathers, divisions and square roots overlaps the next's.
     struct Nat {
       V eps, beta, m, s, e, hi, lo, r, e2, move, ratio_ok, eta1;
@@ -375,7 +375,7 @@ std::vector<at::Tensor> kl_diag_backward(const at::Tensor& g_mean, const at::Ten
       };
       if (L.natural()) {
         // tiles (AVX-512): B1, B2's products and B4 on the tensor's own layout, per-row values
-        // spread to it; B2's row sums by gathers from scratch, in the transposed path's order
+        // spread to it; B2's row sums from scratch (TileLayout::sum_cols)
         T *t_mu = L.buf(scratch, 0), *qq = L.buf(scratch, 1), *pp = L.buf(scratch, 2);
         T* yy = L.buf(scratch, 3);
         for (int64_t k = 0; k < d; ++k) {  // B1

@@ -20,7 +20,8 @@
 // whole vectors of the tensor (L.natural_ptr(X, k)), L.spread(v, k) puts per-row values at
 // their rows' lanes of vector k (a permute), and L.gather_col(b, j) takes column j of W
 // row-major rows in scratch. Elementwise steps can then run without transposes (gathers and
-// scatters cost several vector operations each here), with row sums gathered from scratch.
+// scatters cost several vector operations each here), with row sums taken from scratch
+// (sum_cols: gathers of columns for short rows, row vectors folded pairwise for longer ones).
 // for_each_row_group hands a body several blocks at once, to overlap their dependency chains.
 #pragma once
 
@@ -113,13 +114,56 @@ struct TileLayout {
     return at::vec::gather<sizeof(T)>(b + j, index);
   }
 
-  // per-row sums of the tile's W row-major rows of d at b (scratch): column by column, in the
-  // order of the transposed path's sums
+  // per-row sums of the tile's W row-major rows of d at b (scratch). Short rows (d < 2W): one
+  // gather per column, in the transposed path's order. Longer ones: each row's vectors added up
+  // (the last one masked), then the W row vectors folded pairwise (pair_sum) into one whose
+  // lane r is row r's sum; d gathers cost more from d = 2W on (KL backward at 10,000 rows,
+  // float32, us: d = 32 646 vs 747, d = 48 953 vs 1104; forward d = 64 1660 vs 2564 together
+  // with its tiles up to 8W; at d = 2 and 6 the fold was 10-100% slower). The fold adds in
+  // another order than the transposed path, which a partial last tile takes: a row there may
+  // differ from the same row in a full tile by rounding.
   V sum_cols(const T* b) const {
-    V acc(T(0));
+    if (d == 1) return V::loadu(b);
+#if defined(CPU_CAPABILITY_AVX512)
+    if (d < 2 * W) {
+      V acc(T(0));
+      for (int64_t j = 0; j < d; ++j) acc = acc + gather_col(b, j);
+      return acc;
+    }
+    std::array<V, W> v;
+    const int64_t full = d / W, tail = d % W;
+    for (int r = 0; r < W; ++r) {
+      const T* row = b + r * d;
+      V acc = tail ? V::loadu(row + full * W, tail) : V(T(0));  // masked: zeros past the row
+      for (int64_t c = 0; c < full; ++c) acc = acc + V::loadu(row + c * W);
+      v[r] = acc;
+    }
+    for (int n = W; n > 1; n /= 2)
+      for (int i = 0; i < n / 2; ++i) v[i] = pair_sum(v[2 * i], v[2 * i + 1]);
+    return v[0];
+#else
+    V acc(T(0));  // unreachable: natural() is false
     for (int64_t j = 0; j < d; ++j) acc = acc + gather_col(b, j);
     return acc;
+#endif
   }
+#if defined(CPU_CAPABILITY_AVX512)
+  // lane k of the result: lanes 2k and 2k + 1 of [a, b] (2W lanes) added; so lanes [0, W/2)
+  // hold a's adjacent pairs summed and lanes [W/2, W) b's
+  static V pair_sum(const V& a, const V& b) {
+    if constexpr (sizeof(T) == 4) {
+      const __m512i even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26,
+                                             28, 30);
+      const __m512i odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27,
+                                            29, 31);
+      return V(_mm512_permutex2var_ps(a, even, b)) + V(_mm512_permutex2var_ps(a, odd, b));
+    } else {
+      const __m512i even = _mm512_setr_epi64(0, 2, 4, 6, 8, 10, 12, 14);
+      const __m512i odd = _mm512_setr_epi64(1, 3, 5, 7, 9, 11, 13, 15);
+      return V(_mm512_permutex2var_pd(a, even, b)) + V(_mm512_permutex2var_pd(a, odd, b));
+    }
+  }
+#endif
 
   int64_t cols() const { return d; }
   T* buf(T* scratch, int k) const { return scratch + k * d * W; }
