@@ -36,6 +36,8 @@
 #include <limits>
 #include <vector>
 
+#include "vmath.h"  // PL_ALWAYS_INLINE
+
 namespace projection_layers {
 
 using at::vec::Vectorized;
@@ -115,21 +117,26 @@ struct TileLayout {
   }
 
   // per-row sums of the tile's W row-major rows of d at b (scratch). Short rows (d < 2W): one
-  // gather per column, in the transposed path's order. Longer ones: each row's vectors added up
-  // (the last one masked), then the W row vectors folded pairwise (pair_sum) into one whose
-  // lane r is row r's sum; d gathers cost more from d = 2W on (KL backward at 10,000 rows,
-  // float32, us: d = 32 646 vs 747, d = 48 953 vs 1104; forward d = 64 1660 vs 2564 together
-  // with its tiles up to 8W; at d = 2 and 6 the fold was 10-100% slower). The fold adds in
-  // another order than the transposed path, which a partial last tile takes: a row there may
-  // differ from the same row in a full tile by rounding.
-  V sum_cols(const T* b) const {
+  // gather per column, in the transposed path's order. Longer ones: fold_rows. Forced inline:
+  // GCC called it out of line from the KL kernels otherwise, spilling around the call (perf put
+  // the call at 12% of a layer's forward and backward at d = 6).
+  PL_ALWAYS_INLINE V sum_cols(const T* b) const {
     if (d == 1) return V::loadu(b);
 #if defined(CPU_CAPABILITY_AVX512)
-    if (d < 2 * W) {
-      V acc(T(0));
-      for (int64_t j = 0; j < d; ++j) acc = acc + gather_col(b, j);
-      return acc;
-    }
+    if (d >= 2 * W) return fold_rows(b);
+#endif
+    V acc(T(0));
+    for (int64_t j = 0; j < d; ++j) acc = acc + gather_col(b, j);
+    return acc;
+  }
+#if defined(CPU_CAPABILITY_AVX512)
+  // sum_cols for d >= 2W: each row's vectors added up (the last one masked), then the W row
+  // vectors folded pairwise (pair_sum) into one whose lane r is row r's sum. d gathers cost more
+  // from d = 2W on (KL backward at 10,000 rows, float32, us: d = 32 646 vs 747, d = 48 953 vs
+  // 1104; forward d = 64 1660 vs 2564 together with its tiles up to 8W; at d = 2 and 6 the fold
+  // was 10-100% slower). It adds in another order than the transposed path, which a partial
+  // last tile takes: a row there may differ from the same row in a full tile by rounding.
+  V fold_rows(const T* b) const {
     std::array<V, W> v;
     const int64_t full = d / W, tail = d % W;
     for (int r = 0; r < W; ++r) {
@@ -141,13 +148,7 @@ struct TileLayout {
     for (int n = W; n > 1; n /= 2)
       for (int i = 0; i < n / 2; ++i) v[i] = pair_sum(v[2 * i], v[2 * i + 1]);
     return v[0];
-#else
-    V acc(T(0));  // unreachable: natural() is false
-    for (int64_t j = 0; j < d; ++j) acc = acc + gather_col(b, j);
-    return acc;
-#endif
   }
-#if defined(CPU_CAPABILITY_AVX512)
   // lane k of the result: lanes 2k and 2k + 1 of [a, b] (2W lanes) added; so lanes [0, W/2)
   // hold a's adjacent pairs summed and lanes [W/2, W) b's
   static V pair_sum(const V& a, const V& b) {
