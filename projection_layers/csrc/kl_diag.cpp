@@ -27,17 +27,18 @@ constexpr int kSaved = 9;
 template <typename T>
 constexpr T kSafeHalfExp = sizeof(T) == 4 ? T(40) : T(350);
 
-// The forward takes row mode from this row length on: 8W for float32 with AVX-512 (natural
+// The forward takes row mode from this row length on: 2048 for float32 with AVX-512 (natural
 // tiles), not the 4W of the other kernels. Its per-row steps (F4's division, F6's division and
-// square root, the record's three divisions) fill all W lanes in a tile but one in row mode.
-// Measured at 10,000 rows, forward in tiles vs row mode (us): d = 64 1721 vs 2586 and 1908 vs
-// 2670, d = 96 2771 vs 3528; from d = 128 to 256 within noise of each other. float64 (W = 8)
-// tiles were 5-18% slower at d = 32 to 128. The backward keeps 4W (tiles were 17-28% slower
-// for it at d = 64 to 96 float32).
+// square root, the record's three divisions) fill all W lanes in a tile but one in row mode, and
+// sum_cols folds long rows cheaply. Measured at 10,000 rows, forward in tiles vs row mode (us):
+// d = 64 1660 vs 2564, d = 128 4095 vs 6046, d = 200 7636 vs 11010, d = 400 15434 vs 21109,
+// d = 700 24620 vs 37349, d = 1500 58068 vs 85305 (2048 bounds the tile's scratch, 8 buffers of
+// d x 16, at 1 MB). float64 (W = 8) tiles were 2-7% slower at d = 32 to 256. The backward keeps
+// 4W: in tiles it was 10% slower at d = 64 and 100 (float32).
 template <typename T>
 constexpr int64_t kForwardRowModeMinD =
 #if defined(CPU_CAPABILITY_AVX512)
-    sizeof(T) == 4 ? 2 * kRowModeMinD<T> : kRowModeMinD<T>;
+    sizeof(T) == 4 ? 2048 : kRowModeMinD<T>;
 #else
     kRowModeMinD<T>;
 #endif
