@@ -191,7 +191,7 @@ def _kl_inputs(d, dtype, seed, rows=ROWS):
 @pytest.mark.parametrize("exact", [False, True])
 @pytest.mark.parametrize("rule", ["entropy_kl", "kl"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("d", [*SIZES, 2047, 2049])  # float32's forward: tiles below 2048
+@pytest.mark.parametrize("d", [*SIZES, 255, 257])  # float32's forward: tiles below 256
 def test_kl_diag_kernel_matches_eager(d, dtype, rule, exact, monkeypatch):
     # exact=True: the kernel's closed form, refined on the rows where it lands inside
     (mean, lam, q_mean, q_std), (g_mean, g_std) = _kl_inputs(d, dtype, seed=d)
@@ -492,7 +492,7 @@ def test_the_kernels_log_is_within_1_ulp(dtype):
 
 
 # a tile of one column; natural tiles; row mode for float64 and backwards; row mode everywhere
-@pytest.mark.parametrize("d", [1, 3, 70, 2050])
+@pytest.mark.parametrize("d", [1, 3, 70, 300])
 @pytest.mark.parametrize("bad", [0.0, -1.0, math.nan, math.inf])
 @pytest.mark.parametrize("kernels_on", [True, False])
 def test_a_bad_q_std_is_named_on_every_path(d, bad, kernels_on, monkeypatch):

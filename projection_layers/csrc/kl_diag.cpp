@@ -27,18 +27,20 @@ constexpr int kSaved = 9;
 template <typename T>
 constexpr T kSafeHalfExp = sizeof(T) == 4 ? T(40) : T(350);
 
-// The forward takes row mode from this row length on: 2048 for float32 with AVX-512 (natural
+// The forward takes row mode from this row length on: 256 for float32 with AVX-512 (natural
 // tiles), not the 4W of the other kernels. Its per-row steps (F4's division, F6's division and
 // square root, the record's three divisions) fill all W lanes in a tile but one in row mode, and
 // sum_cols folds long rows cheaply. Measured at 10,000 rows, forward in tiles vs row mode (us):
-// d = 64 1660 vs 2564, d = 128 4095 vs 6046, d = 200 7636 vs 11010, d = 400 15434 vs 21109,
-// d = 700 24620 vs 37349, d = 1500 58068 vs 85305 (2048 bounds the tile's scratch, 8 buffers of
-// d x 16, at 1 MB). float64 (W = 8) tiles were 2-7% slower at d = 32 to 256. The backward keeps
-// 4W: in tiles it was 10% slower at d = 64 and 100 (float32).
+// d = 64 1660 vs 2564, d = 128 4095 vs 6046, d = 200 7636 vs 11010 (and beyond: d = 400 15434 vs
+// 21109, d = 1500 58068 vs 85305). The bound is for accuracy: a partial last tile takes the
+// transposed path, whose row sums add the d columns one after another (an error bound of d ulp,
+// against about d/W in row mode); 256 keeps that within 4x of the 4W the other kernels allow.
+// float64 (W = 8) tiles were 2-7% slower at d = 32 to 256. The backward keeps 4W: in tiles it was
+// 10% slower at d = 64 and 100 (float32).
 template <typename T>
 constexpr int64_t kForwardRowModeMinD =
 #if defined(CPU_CAPABILITY_AVX512)
-    sizeof(T) == 4 ? 2048 : kRowModeMinD<T>;
+    sizeof(T) == 4 ? 256 : kRowModeMinD<T>;
 #else
     kRowModeMinD<T>;
 #endif
