@@ -133,7 +133,7 @@ struct TileLayout {
   // sum_cols for d >= 2W: each row's vectors added up (the last one masked), then the W row
   // vectors folded pairwise (pair_sum) into one whose lane r is row r's sum. d gathers cost more
   // from d = 2W on (KL backward at 10,000 rows, float32, us: d = 32 646 vs 747, d = 48 953 vs
-  // 1104; forward d = 64 1660 vs 2564 together with its tiles up to 8W; at d = 2 and 6 the fold
+  // 1104; forward d = 64 1660 vs 2564 with the KL forward in tiles there; at d = 2 and 6 the fold
   // was 10-100% slower). It adds in another order than the transposed path, which a partial
   // last tile takes: a row there may differ from the same row in a full tile by rounding.
   V fold_rows(const T* b) const {
