@@ -87,7 +87,7 @@ def build(
         built = Path(cpp_extension._get_build_directory(full_name, False), f"{full_name}.so")
         if not built.exists():  # a first build takes a while: say so, so no one thinks it hangs
             log.warning(
-                "projection_layers: compiling the fused CPU kernels (%s; once, about a minute)", isa
+                "projection_layers: compiling %s (%s; once, about a minute)", full_name, isa
             )
         return cpp_extension.load(
             name=full_name,
