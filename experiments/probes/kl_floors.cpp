@@ -7,8 +7,9 @@
 //   backward writes two zero gradients. Its cost is what any fused layer with this interface
 //   pays to torch's autograd and allocator.
 // arithmetic_floor: the layer's per-element arithmetic at the layer's precision, one pass each
-//   way (the forward's 4 vectors per iteration, so that their chains overlap): forward rho = lam - log q_std + s, w = (mu - q_mean) / q_std,
-//   exp(2 rho) and expm1(2 rho) (exp_expm1), the mixture's square root and log; backward
+//   way (the forward's 4 vectors per iteration, so that their chains overlap): forward
+//   rho = lam - log q_std + s, w = (mu - q_mean) / q_std, exp(2 rho) and expm1(2 rho)
+//   (exp_expm1), the mixture's square root and log; backward
 //   (q_std / new_std)^2 and ((mu - q_mean) / q_std) / q_std with the products around them. The
 //   per-row values are constants (no row logic, no record) and the row sums are running vector
 //   sums over all elements (fewer operations than a row sum). Its outputs are checked against
