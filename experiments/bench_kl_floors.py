@@ -27,6 +27,7 @@ Float32 only. The probe extension is compiled on the first run (about 30 s). Run
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import platform
 from pathlib import Path
@@ -49,24 +50,24 @@ def probe_module() -> ModuleType:
     return module
 
 
-def _node_case(name: str, attribute: str) -> BL.Case:
-    layer = next(c for c in BL.CASES if c.name == "entropy+KL diag")
+def _node_case(layer: BL.Case, name: str, attribute: str) -> BL.Case:
+    """``layer`` with the probe node ``attribute`` in place of the projection."""
 
     def proj(*inputs: torch.Tensor) -> BL.Tensors:
         return tuple(getattr(probe_module(), attribute)(*inputs)[:2])
 
-    return BL.Case(name, False, layer.make, proj, layer.plain)
+    return dataclasses.replace(layer, name=name, proj=proj)
 
 
 def cases() -> list[BL.Case]:
     """The layer and its three floors, all against the plain ``(mean, exp(lam))``."""
     by_name = {c.name: c for c in BL.CASES}
-    layer, traffic = by_name["entropy+KL diag"], by_name["E+KL diag floor"]
+    layer = by_name["entropy+KL diag"]
     return [
         layer,
-        _node_case("interface floor", "interface_floor"),
-        BL.Case("traffic floor", False, traffic.make, traffic.proj, traffic.plain),
-        _node_case("arithmetic floor", "arithmetic_floor"),
+        _node_case(layer, "interface floor", "interface_floor"),
+        dataclasses.replace(by_name["E+KL diag floor"], name="traffic floor"),
+        _node_case(layer, "arithmetic floor", "arithmetic_floor"),
     ]
 
 

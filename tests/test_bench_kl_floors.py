@@ -7,9 +7,6 @@ import torch
 from experiments import bench_kl_floors
 from experiments.bench_kl_floors import probe_module
 
-S, ETA, ETA1 = 0.01, 0.3, 0.9  # the probe's constants for s, eta2, eta1
-T1_BAR, R_BAR, LAM_SHIFT, M_BAR = 0.05, 0.2, 0.01, 0.4
-
 
 def _inputs(rows: int, d: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     gen = torch.Generator().manual_seed(seed)
@@ -22,12 +19,13 @@ def _inputs(rows: int, d: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
 def test_arithmetic_floor_forward_computes_the_layers_per_element_terms(rows, d) -> None:
     mean, lam, q_mean, q_std = _inputs(rows, d)
     new_mean, new_std, big_e, sums = probe_module().arithmetic_forward(mean, lam, q_mean, q_std)
+    c = probe_module().constants  # the probe's stand-ins for the per-row values
     m, lm, qm, qs = (t.double() for t in (mean, lam, q_mean, q_std))
-    rho = lm - qs.log() + S
-    mix = ETA * torch.exp(2 * rho) + (1 - ETA)
+    rho = lm - qs.log() + c["s"]
+    mix = c["eta"] * torch.exp(2 * rho) + (1 - c["eta"])
     torch.testing.assert_close(big_e.double(), torch.exp(2 * rho), rtol=1e-6, atol=0)
     torch.testing.assert_close(new_std.double(), qs * mix.sqrt(), rtol=1e-6, atol=0)
-    torch.testing.assert_close(new_mean.double(), qm + ETA1 * (m - qm), rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(new_mean.double(), qm + c["eta1"] * (m - qm), rtol=1e-6, atol=1e-7)
     totals = sums.double().sum(-1)
     expected = torch.stack(
         [(((m - qm) / qs) ** 2).sum(), torch.expm1(2 * rho).sum(), mix.log().sum()]
@@ -39,17 +37,18 @@ def test_arithmetic_floor_backward_computes_its_products() -> None:
     mean, lam, q_mean, q_std = _inputs(9, 7, seed=1)
     _, new_std, big_e, _ = probe_module().arithmetic_forward(mean, lam, q_mean, q_std)
     g_mean, g_std = _inputs(9, 7, seed=2)[:2]
+    c = probe_module().constants
     grad_mean, grad_lam = probe_module().arithmetic_backward(
         g_mean, g_std, mean, q_mean, q_std, new_std, big_e
     )
     qs, ns, e = q_std.double(), new_std.double(), big_e.double()
-    p = ETA * e * (qs / ns) ** 2
-    z = g_std.double() * ns + T1_BAR
+    p = c["eta"] * e * (qs / ns) ** 2
+    z = g_std.double() * ns + c["t1_bar"]
     torch.testing.assert_close(
-        grad_lam.double(), p * z + R_BAR * e - LAM_SHIFT, rtol=1e-5, atol=1e-6
+        grad_lam.double(), p * z + c["r_bar"] * e - c["lam_shift"], rtol=1e-5, atol=1e-6
     )
     delta = (mean - q_mean).double()
-    expected_mean = ETA1 * g_mean.double() + M_BAR * delta / qs**2
+    expected_mean = c["eta1"] * g_mean.double() + c["m_bar"] * delta / qs**2
     torch.testing.assert_close(grad_mean.double(), expected_mean, rtol=1e-5, atol=1e-6)
 
 

@@ -219,4 +219,13 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       "node with the KL layer's per-element arithmetic only: (new mean, new std, sums [3, W])");
   m.def("arithmetic_forward", &arithmetic_forward, "(new mean, new std, E, sums [3, W])");
   m.def("arithmetic_backward", &arithmetic_backward, "(grad mean, grad lam)");
+  py::dict constants;  // the per-row stand-ins, for the tests of the formulas
+  constants["s"] = kShift;
+  constants["eta"] = kEta;
+  constants["eta1"] = kEta1;
+  constants["t1_bar"] = kT1Bar;
+  constants["r_bar"] = kRBar;
+  constants["lam_shift"] = kLamShift;
+  constants["m_bar"] = kMBar;
+  m.attr("constants") = constants;
 }
