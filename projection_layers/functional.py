@@ -37,6 +37,8 @@ from .softmax import (
 )
 from .tempered import (
     bernoulli_entropy,
+    bernoulli_projected_logits,
+    bernoulli_temperature,
     tempered_bernoulli_projection,
     tempered_softmax_projection,
     tempered_temperature,
@@ -46,6 +48,8 @@ __all__ = [
     "LOG_2PI",
     "METHODS",
     "bernoulli_entropy",
+    "bernoulli_projected_logits",
+    "bernoulli_temperature",
     "LOG_2PI_E",
     "entropy_feasible",
     "entropy_kl_inverse",

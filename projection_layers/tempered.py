@@ -271,6 +271,19 @@ def tempered_softmax_projection(
     return torch.cat(parts, dim=-1)
 
 
+def bernoulli_temperature(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
+    r"""The shared inverse temperature $s \in (0, 1]$ of `tempered_bernoulli_projection()`, per
+    row ``[...]``: 1 where the total entropy of the Bernoulli factors with logits ``[..., n]`` is
+    at least $\beta \le n\log 2$, else the root of $\sum_k \mathcal H(\sigma(s x_k)) = \beta$
+    (each factor the two-category soft-max of $(0, x_k)$).
+
+    Raises:
+        ValueError: for a bound above $n\log 2$.
+    """
+    pairs = torch.stack([torch.zeros_like(logits), logits], dim=-1).flatten(-2)
+    return tempered_temperature(pairs, min_entropy, (2,) * logits.shape[-1])
+
+
 def tempered_bernoulli_projection(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
     r"""Logits $s x$ of independent Bernoulli factors with logits ``x [..., n]`` (``MultiBinary``),
     tempered with one shared $s$ so that the total entropy is $\ge \beta$ (on the bound where it
@@ -283,9 +296,38 @@ def tempered_bernoulli_projection(logits: Tensor, min_entropy: float | Tensor) -
     Raises:
         ValueError: for a bound above $n\log 2$.
     """
-    pairs = torch.stack([torch.zeros_like(logits), logits], dim=-1).flatten(-2)
-    s = tempered_temperature(pairs, min_entropy, (2,) * logits.shape[-1])
-    return s.unsqueeze(-1) * logits
+    return bernoulli_temperature(logits, min_entropy).unsqueeze(-1) * logits
+
+
+def bernoulli_projected_logits(logits: Tensor, min_entropy: float) -> Tensor:
+    r"""Logits of the projection of independent Bernoulli factors: ``logits`` itself (the same
+    tensor) if their total entropy is $\ge \beta$ in every row, where the projection is the
+    identity, else `tempered_bernoulli_projection()`.
+
+    The Bernoulli twin of
+    [`softmax_projected_logits()`][projection_layers.softmax.softmax_projected_logits], for a
+    policy's per-step call: one cheap test without a graph, the projection only where the bound
+    binds somewhere (same values and first and second derivatives, since the projection selects
+    $s = 1$ where the bound holds). Not for ``torch.compile`` (the test reads the data).
+
+    Args:
+        logits: Bernoulli logits ``[..., n]``.
+        min_entropy: $\beta \le n\log 2$, one float for every row.
+
+    Raises:
+        ValueError: for a bound above $n\log 2$.
+        TypeError: if ``min_entropy`` is a tensor.
+    """
+    if isinstance(min_entropy, Tensor):
+        raise TypeError("min_entropy must be a float here; use tempered_bernoulli_projection")
+    beta = float(min_entropy)
+    check_min_entropy(beta, 2 ** logits.shape[-1])
+    if logits.numel() == 0:
+        return logits
+    x = logits.detach() if logits.requires_grad else logits
+    if bernoulli_entropy(x).min().item() >= beta:
+        return logits
+    return tempered_bernoulli_projection(logits, beta)
 
 
 def bernoulli_entropy(logits: Tensor) -> Tensor:

@@ -189,3 +189,25 @@ def test_bad_arguments_name_the_parameter():
         PF.softmax_entropy_projection(z, 2.0, method="tempered")
     with pytest.raises(ValueError, match="min_entropy must be <= log"):
         PF.tempered_bernoulli_projection(z, 3.0)
+
+
+def test_bernoulli_projected_logits_shortcut_and_temperature():
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(12, 3, generator=gen, dtype=torch.float64) * 2
+    beta = 0.6 * 3 * math.log(2)
+    assert PF.bernoulli_projected_logits(x, -1.0) is x  # holds in every row: the same tensor
+    out = PF.bernoulli_projected_logits(x, beta)
+    torch.testing.assert_close(out, PF.tempered_bernoulli_projection(x, beta))
+    s = PF.bernoulli_temperature(x, beta)
+    active = PF.bernoulli_entropy(x) < beta
+    assert active.any() and not active.all()
+    assert (s[~active] == 1).all() and ((s[active] > 0) & (s[active] < 1)).all()
+    torch.testing.assert_close(out, s.unsqueeze(-1) * x)
+    y = x.clone().requires_grad_()
+    (g,) = torch.autograd.grad(PF.bernoulli_projected_logits(y, beta).sum(), y)
+    (ref,) = torch.autograd.grad(PF.tempered_bernoulli_projection(y, beta).sum(), y)
+    torch.testing.assert_close(g, ref)
+    with pytest.raises(ValueError, match="min_entropy must be <= log"):
+        PF.bernoulli_projected_logits(x, 3 * math.log(2) + 0.01)
+    with pytest.raises(TypeError, match="float"):
+        PF.bernoulli_projected_logits(x, torch.tensor(0.5))
