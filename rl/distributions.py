@@ -1,0 +1,516 @@
+r"""Stable-Baselines3 action distributions with a hard entropy bound (Sec. 6, Eq. 7).
+
+Each class below is the SB3 distribution that ``make_proba_distribution`` builds for an action
+space, with the same constructor arguments, network head (``proba_distribution_net``) and
+``proba_distribution`` signature. Its ``proba_distribution`` passes the parameters through a
+projection layer of `projection_layers` first, so that the distribution it builds satisfies
+
+$$
+\mathcal H(\pi(\cdot|s)) \ge \beta \quad \text{for every state } s \qquad (7)
+$$
+
+where $\mathcal H$ is the entropy of the whole action distribution (the sum of the factors'
+entropies for a product), and it is the identity in every state where the bound already holds.
+Whatever builds the distribution (SB3's ``_get_action_dist_from_latent`` or a custom policy's
+override of it) gets the bound, as long as it calls ``self.action_dist.proba_distribution``.
+
+| action space | SB3 distribution | projection |
+|---|---|---|
+| ``Box`` | ``DiagGaussian...`` | Prop. 2 on the log-std, $\log\sigma_i + \max(0, -h)/d$ (Eq. 5) |
+| ``Box``, ``use_sde=True`` | ``StateDependentNoise...`` | Prop. 2 per state on gSDE's std |
+| ``Discrete`` | ``Categorical...`` | the mixture of Sec. 6, or the tempered soft-max |
+| ``MultiDiscrete`` | ``MultiCategorical...`` | tempered, one temperature for all factors |
+| ``MultiBinary`` | ``Bernoulli...`` | tempered Bernoulli logits, one temperature |
+
+(``...`` is ``Distribution``; the projected classes are ``Projected`` + the SB3 name.)
+
+The bound $\beta$ lives in the projection layer's float64 buffer. The policy owns the layer as
+its submodule ``action_projection`` (so the bound is saved, loaded and moved with it) and the
+distribution holds a reference to it as `ProjectedDistribution.projection`. Every
+``proba_distribution`` call builds fresh ``torch.distributions`` objects (TRPO keeps a shallow
+copy of the old one), and each projection is twice differentiable (TRPO's Fisher-vector
+products).
+
+**gSDE.** SB3's state-dependent exploration acts with $a = \mu(s) + z(s)^T W$,
+$W_{ij} \sim \mathcal N(0, \sigma_{ij}^2)$ drawn once per ``reset_noise``, and scores actions with
+$\mathcal N(\mu(s), v(s) + \epsilon)$, $v_j(s) = \sum_i z_i(s)^2\sigma_{ij}^2$. The projection
+applies Prop. 2 to $\tfrac12\log(v(s) + \epsilon)$ row by row, which multiplies the std of state s
+by $c(s) = \exp(\max(0, -h_s)/d) \ge 1$; where $c(s) > 1$ the noise becomes
+$c(s)\,(z(s)^T W + \sqrt\epsilon\,\xi)$, $\xi \sim \mathcal N(0, I)$, whose variance
+$c(s)^2(v(s) + \epsilon)$ is exactly that of the projected distribution, so the actions taken
+follow the distribution whose entropy is bounded. Where the bound holds, sampling is SB3's own.
+
+**Not covered.** ``squash_output=True`` (gSDE followed by tanh): the entropy of
+$\tanh(X)$, $X \sim \mathcal N(\mu, \sigma^2)$, is $\mathcal H(X) + \mathbb E[\log(1 -
+\tanh^2 X)]$; it has no closed form, it tends to $-\infty$ as $\sigma \to \infty$ (the mass piles
+up at $\pm 1$) as well as when $\sigma \to 0$, and its maximum over $\sigma$ falls without bound as
+$|\mu|$ grows. So no projection of the std alone can guarantee $\mathcal H \ge \beta$, and
+`projected_distribution()` raises.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import (
+    BernoulliDistribution,
+    CategoricalDistribution,
+    DiagGaussianDistribution,
+    Distribution,
+    MultiCategoricalDistribution,
+    StateDependentNoiseDistribution,
+)
+from torch import nn
+from torch.distributions import Bernoulli, Categorical, Normal
+
+from projection_layers import (
+    BernoulliEntropyProjection,
+    GaussianEntropyProjection,
+    SoftmaxEntropyProjection,
+)
+from projection_layers.functional import (
+    METHODS,
+    bernoulli_entropy,
+    bernoulli_projected_logits,
+    bernoulli_temperature,
+    gaussian_entropy_log_std,
+    softmax_entropy,
+    softmax_projected_logits,
+    tempered_temperature,
+)
+
+__all__ = [
+    "ProjectedBernoulliDistribution",
+    "ProjectedCategoricalDistribution",
+    "ProjectedDiagGaussianDistribution",
+    "ProjectedDistribution",
+    "ProjectedMultiCategoricalDistribution",
+    "ProjectedStateDependentNoiseDistribution",
+    "max_entropy",
+    "projected_distribution",
+]
+
+
+def max_entropy(action_space: spaces.Space) -> float:
+    r"""The largest entropy of a distribution on ``action_space``, the upper end of the bounds
+    $\beta$ it admits.
+
+    Args:
+        action_space: ``Discrete(n)`` ($\log n$), ``MultiDiscrete(nvec)`` ($\sum_g \log n_g$),
+            ``MultiBinary(n)`` ($n\log 2$) or ``Box`` ($+\infty$).
+
+    Returns:
+        The maximum, in nats.
+
+    Raises:
+        ValueError: for any other space.
+    """
+    if isinstance(action_space, spaces.Discrete):
+        return math.log(int(action_space.n))
+    if isinstance(action_space, spaces.MultiDiscrete):
+        return float(sum(math.log(int(n)) for n in action_space.nvec.flatten()))
+    if isinstance(action_space, spaces.MultiBinary):
+        return int(math.prod(action_space.shape)) * math.log(2.0)
+    if isinstance(action_space, spaces.Box):
+        return math.inf
+    raise ValueError(
+        "action_space must be Box, Discrete, MultiDiscrete or MultiBinary, got "
+        f"{type(action_space).__name__}"
+    )
+
+
+class ProjectedDistribution:
+    """What every projected distribution adds to its SB3 base: the projection layer holding the
+    bound, and per-state statistics of the last distribution built.
+
+    Attributes:
+        projection: the layer whose float64 buffer holds $\\beta$ (the policy's
+            ``action_projection``, which saves and moves it).
+    """
+
+    projection: nn.Module
+
+    @property
+    def min_entropy(self) -> float:
+        r"""The bound $\beta$ in force (nats)."""
+        return float(self.projection.min_entropy)
+
+    def unprojected_entropy(self) -> th.Tensor:
+        """The entropy, per state ``[batch]``, of the distribution the parameters of the last
+        ``proba_distribution`` call give without the projection."""
+        raise NotImplementedError
+
+    def _diagnostics(self) -> dict[str, th.Tensor]:
+        return {}
+
+    def entropy_stats(self) -> dict[str, th.Tensor]:
+        r"""Per-state entropies of the last distribution built, before and after the projection.
+
+        Returns:
+            ``entropy`` (projected), ``entropy_unprojected`` and ``active`` (bool: the unprojected
+            entropy is below the bound, so the projection changed the distribution), each
+            ``[batch]``; soft-max and Bernoulli distributions add how far the projection moved:
+            ``inverse_temperature`` $s$ of the tempered projection or ``mixture_weight``
+            $\alpha$ of the mixture (1 where inactive), and, for ``Discrete``, ``logit_spread``
+            (largest minus smallest unprojected logit).
+        """
+        with th.no_grad():
+            raw = self.unprojected_entropy()
+            projected = self.entropy()  # type: ignore[attr-defined]
+            # compared in float64, as the bound test of proba_distribution
+            active = raw.double() < self.min_entropy
+            return {
+                "entropy": projected,
+                "entropy_unprojected": raw,
+                "active": active,
+                **self._diagnostics(),
+            }
+
+
+class ProjectedDiagGaussianDistribution(ProjectedDistribution, DiagGaussianDistribution):
+    r"""SB3's ``DiagGaussianDistribution(action_dim)`` with the std projected by Prop. 2.
+
+    ``proba_distribution(mean_actions, log_std)`` builds ``Normal(mean_actions, std)`` with
+    $\log\sigma_i = \lambda_i + \max(0, -h(\lambda, \beta))/d$ (Eq. 5), so the entropy of the whole
+    d-dimensional Gaussian is at least $\beta$, exactly $\beta$ where the bound is active. SB3's
+    ``log_std`` $\lambda$ ``[d]`` is one for all states, so the std is computed once per call;
+    without a graph (rollouts) it is reused until ``log_std`` or the bound changes. A ``log_std``
+    given per state ``[batch, d]`` (a custom policy) is projected row by row.
+    """
+
+    projection: GaussianEntropyProjection
+
+    def proba_distribution(  # type: ignore[override]
+        self, mean_actions: th.Tensor, log_std: th.Tensor
+    ) -> ProjectedDiagGaussianDistribution:
+        """Build a fresh ``Normal(mean_actions, projected std)``.
+
+        Args:
+            mean_actions: means ``[batch, d]``.
+            log_std: the unprojected log-std $\\lambda$, ``[d]`` or ``[batch, d]``.
+
+        Returns:
+            ``self``, holding the new ``torch.distributions.Normal``.
+        """
+        if log_std.dim() == 1 and not (log_std.requires_grad and th.is_grad_enabled()):
+            std = self._rollout_std(log_std)
+        else:
+            std = self._projected_std(log_std, self.projection.min_entropy)
+        self.log_std_unprojected = log_std
+        self.distribution = Normal(mean_actions, std.expand_as(mean_actions))
+        return self
+
+    def _rollout_std(self, log_std: th.Tensor) -> th.Tensor:
+        # the std is one for all states and only changes with an update (which bumps log_std's
+        # _version), a move (.to() swaps its data) or the bound, so a rollout computes it once
+        beta = self.projection.min_entropy
+        key = (log_std._version, log_std.data_ptr(), beta)
+        cached = self.__dict__.get("_cached_std")
+        if cached is None or cached[0] is not log_std or cached[1] != key:
+            with th.no_grad():
+                std = self._projected_std(log_std, beta)
+            cached = self.__dict__["_cached_std"] = (log_std, key, std)
+        return cached[2]
+
+    def _projected_std(self, log_std: th.Tensor, beta: float) -> th.Tensor:
+        """Prop. 2; where the bound holds in every row the layer is the identity, so
+        ``exp(log_std)`` is used (same values and derivatives)."""
+        raw = gaussian_entropy_log_std(log_std.detach().double())
+        if raw.numel() == 0 or raw.min().item() >= beta:
+            return log_std.exp()
+        return self.projection(log_std, min_entropy=beta)
+
+    def unprojected_entropy(self) -> th.Tensor:
+        raw = gaussian_entropy_log_std(self.log_std_unprojected.detach().double())
+        return raw.expand(self.distribution.loc.shape[:-1])
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a copy's log_std is a new tensor whose version counter starts again: drop the cache
+        state = self.__dict__.copy()
+        state.pop("_cached_std", None)
+        return state
+
+
+class ProjectedStateDependentNoiseDistribution(
+    ProjectedDistribution, StateDependentNoiseDistribution
+):
+    r"""SB3's gSDE distribution with Prop. 2 applied per state (see the module docstring).
+
+    ``proba_distribution(mean_actions, log_std, latent_sde)`` computes SB3's std
+    $\sqrt{v(s) + \epsilon}$ and, in the states where its entropy is below $\beta$, raises every
+    log-std of the state by $\max(0, -h_s)/d$ (Prop. 2, Eq. 5); ``sample`` scales the exploration
+    noise of those states alike. Only ``squash_output=False`` (``bijector is None``).
+    """
+
+    projection: GaussianEntropyProjection
+    noise_scale: th.Tensor | None = None
+    """Projected over SB3's std, ``[batch, d]``, where the bound binds in some state; else None."""
+
+    def proba_distribution(  # type: ignore[override]
+        self, mean_actions: th.Tensor, log_std: th.Tensor, latent_sde: th.Tensor
+    ) -> ProjectedStateDependentNoiseDistribution:
+        """Build a fresh ``Normal`` whose std is SB3's gSDE std projected per state.
+
+        Args:
+            mean_actions: means ``[batch, d]``.
+            log_std: gSDE's log-std parameter ``[latent_sde_dim, d]`` (or ``[latent_sde_dim, 1]``).
+            latent_sde: the latent features ``[batch, latent_sde_dim]``.
+
+        Returns:
+            ``self``, holding the new ``torch.distributions.Normal``.
+        """
+        self._latent_sde = latent_sde if self.learn_features else latent_sde.detach()
+        variance = th.mm(self._latent_sde**2, self.get_std(log_std) ** 2)
+        std = th.sqrt(variance + self.epsilon)  # SB3's std, exactly
+        log_scale = std.log()
+        # the bound test in float64, as the policy's float bound
+        raw = gaussian_entropy_log_std(log_scale.detach().double())
+        beta = self.projection.min_entropy
+        self.entropy_unprojected_ = raw
+        self.noise_scale = None
+        if raw.numel() and raw.min().item() < beta:
+            active = (raw < beta).unsqueeze(-1)
+            projected = th.where(active, self.projection(log_scale, min_entropy=beta), std)
+            self.noise_scale = projected.detach() / std.detach()
+            self.noise_active = active
+            std = projected
+        self.distribution = Normal(mean_actions, std)
+        return self
+
+    def sample(self) -> th.Tensor:
+        """SB3's gSDE sample, with the noise of the projected states scaled to their std."""
+        noise = self.get_noise(self._latent_sde)
+        if self.noise_scale is not None:
+            # c (z^T W + sqrt(eps) xi) has variance c^2 (v + eps): the projected distribution's
+            xi = th.randn_like(noise)
+            scaled = self.noise_scale * (noise + math.sqrt(self.epsilon) * xi)
+            noise = th.where(self.noise_active, scaled, noise)
+        return self.distribution.mean + noise
+
+    def unprojected_entropy(self) -> th.Tensor:
+        return self.entropy_unprojected_
+
+
+class ProjectedCategoricalDistribution(ProjectedDistribution, CategoricalDistribution):
+    r"""SB3's ``CategoricalDistribution(action_dim)`` whose logits go through
+    [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection] (Sec. 6): the mixture
+    $\alpha r + (1-\alpha)/n$, $\alpha = (\log n - \beta)/(\log n - \mathcal H(r))$, or, with
+    ``method="tempered"``, $\operatorname{softmax}(s z)$ on the bound. One cheap bound test per call
+    ([`softmax_projected_logits()`][projection_layers.softmax.softmax_projected_logits]); the
+    layer runs only where the bound binds in some state.
+    """
+
+    projection: SoftmaxEntropyProjection
+
+    def proba_distribution(  # type: ignore[override]
+        self, action_logits: th.Tensor
+    ) -> ProjectedCategoricalDistribution:
+        """Build a fresh ``Categorical`` from the projected log-probabilities.
+
+        Args:
+            action_logits: unprojected logits ``[batch, n]``.
+
+        Returns:
+            ``self``, holding the new ``torch.distributions.Categorical``.
+        """
+        proj = self.projection
+        beta = proj.min_entropy
+        logits = action_logits
+        if beta > 0.0:  # every soft-max distribution has entropy >= 0
+            logits = softmax_projected_logits(action_logits, beta, proj.exact, proj.method)
+        self.logits_unprojected = action_logits
+        self.distribution = Categorical(logits=logits)
+        return self
+
+    def unprojected_entropy(self) -> th.Tensor:
+        return softmax_entropy(self.logits_unprojected)
+
+    def _diagnostics(self) -> dict[str, th.Tensor]:
+        logits = self.logits_unprojected
+        out = {"logit_spread": logits.amax(-1) - logits.amin(-1)}
+        if self.projection.method == "tempered":
+            out["inverse_temperature"] = tempered_temperature(logits, self.min_entropy)
+        else:  # p = alpha r + (1 - alpha) / n, read at the most likely action
+            n = logits.shape[-1]
+            top = logits.argmax(-1, keepdim=True)
+            r_top = th.softmax(logits, -1).gather(-1, top).squeeze(-1)
+            p_top = self.distribution.probs.gather(-1, top).squeeze(-1)
+            gap = r_top - 1.0 / n
+            alpha = (p_top - 1.0 / n) / th.where(gap > 0, gap, th.ones_like(gap))
+            out["mixture_weight"] = th.where(gap > 0, alpha, th.ones_like(alpha))
+        return out
+
+
+class ProjectedMultiCategoricalDistribution(ProjectedDistribution, MultiCategoricalDistribution):
+    r"""SB3's ``MultiCategoricalDistribution(action_dims)`` (``MultiDiscrete``) whose factors are
+    tempered with one shared temperature, $p_g = \operatorname{softmax}(s z_g)$: the KL projection
+    of the product onto $\sum_g \mathcal H(p_g) \ge \beta$ (see
+    [`tempered`][projection_layers.tempered]), on the bound where it is active.
+    """
+
+    projection: SoftmaxEntropyProjection
+
+    def proba_distribution(  # type: ignore[override]
+        self, action_logits: th.Tensor
+    ) -> ProjectedMultiCategoricalDistribution:
+        """Build fresh ``Categorical`` factors from the projected log-probabilities.
+
+        Args:
+            action_logits: the factors' unprojected logits side by side, ``[batch, sum(nvec)]``.
+
+        Returns:
+            ``self``, holding the new list of ``torch.distributions.Categorical``.
+        """
+        proj = self.projection
+        beta = proj.min_entropy
+        logits = action_logits
+        if beta > 0.0:
+            logits = softmax_projected_logits(
+                action_logits, beta, method=proj.method, sizes=proj.sizes
+            )
+        self.logits_unprojected = action_logits
+        self.distribution = [
+            Categorical(logits=split) for split in th.split(logits, list(proj.sizes), dim=1)
+        ]
+        return self
+
+    def unprojected_entropy(self) -> th.Tensor:
+        return softmax_entropy(self.logits_unprojected, self.projection.sizes)
+
+    def _diagnostics(self) -> dict[str, th.Tensor]:
+        s = tempered_temperature(self.logits_unprojected, self.min_entropy, self.projection.sizes)
+        return {"inverse_temperature": s}
+
+
+class ProjectedBernoulliDistribution(ProjectedDistribution, BernoulliDistribution):
+    r"""SB3's ``BernoulliDistribution(action_dims)`` (``MultiBinary``) whose logits are tempered
+    with one shared $s$, $x \mapsto s x$, so that the bits' total entropy is at least $\beta$
+    ([`BernoulliEntropyProjection`][projection_layers.BernoulliEntropyProjection]).
+    """
+
+    projection: BernoulliEntropyProjection
+
+    def proba_distribution(  # type: ignore[override]
+        self, action_logits: th.Tensor
+    ) -> ProjectedBernoulliDistribution:
+        """Build a fresh ``Bernoulli`` from the projected logits.
+
+        Args:
+            action_logits: unprojected logits ``[batch, n]``.
+
+        Returns:
+            ``self``, holding the new ``torch.distributions.Bernoulli``.
+        """
+        beta = self.projection.min_entropy
+        logits = action_logits
+        if beta > 0.0:
+            logits = bernoulli_projected_logits(action_logits, beta)
+        self.logits_unprojected = action_logits
+        self.distribution = Bernoulli(logits=logits)
+        return self
+
+    def unprojected_entropy(self) -> th.Tensor:
+        return bernoulli_entropy(self.logits_unprojected)
+
+    def _diagnostics(self) -> dict[str, th.Tensor]:
+        return {
+            "inverse_temperature": bernoulli_temperature(self.logits_unprojected, self.min_entropy)
+        }
+
+
+_PROJECTED: dict[type[Distribution], type[ProjectedDistribution]] = {
+    DiagGaussianDistribution: ProjectedDiagGaussianDistribution,
+    StateDependentNoiseDistribution: ProjectedStateDependentNoiseDistribution,
+    CategoricalDistribution: ProjectedCategoricalDistribution,
+    MultiCategoricalDistribution: ProjectedMultiCategoricalDistribution,
+    BernoulliDistribution: ProjectedBernoulliDistribution,
+}
+
+
+def _projection_layer(
+    dist: Distribution, min_entropy: float, softmax_method: str | None, exact: bool
+) -> nn.Module:
+    if softmax_method is not None and softmax_method not in METHODS:
+        raise ValueError(f"softmax_method must be one of {list(METHODS)}, got {softmax_method!r}")
+    if isinstance(dist, DiagGaussianDistribution | StateDependentNoiseDistribution):
+        return GaussianEntropyProjection(min_entropy)  # softmax_method and exact do not apply
+    if isinstance(dist, CategoricalDistribution):
+        if softmax_method is None:
+            raise ValueError("softmax_method is required for a Categorical distribution")
+        return SoftmaxEntropyProjection(min_entropy, exact=exact, method=softmax_method)
+    name = type(dist).__name__
+    if softmax_method == "mixture":
+        raise ValueError(
+            f"softmax_method='mixture' is only defined for a single categorical (Discrete), "
+            f"not for the {name} of a product action space: the mixture of a product of "
+            "distributions with the uniform one is not a product; use softmax_method='tempered' "
+            "(or None, which means it here)"
+        )
+    if exact:
+        raise ValueError(
+            f"exact=True applies to softmax_method='mixture' (Discrete) only; the tempered "
+            f"projection of a {name} already lands on the bound"
+        )
+    if isinstance(dist, MultiCategoricalDistribution):
+        sizes = [int(n) for n in dist.action_dims]
+        return SoftmaxEntropyProjection(min_entropy, method="tempered", sizes=sizes)
+    return BernoulliEntropyProjection(min_entropy)
+
+
+def projected_distribution(
+    dist: Distribution,
+    min_entropy: float,
+    softmax_method: str | None = None,
+    exact: bool = False,
+) -> ProjectedDistribution:
+    r"""The projected twin of one of SB3's distributions, with its projection layer.
+
+    The twin takes over the state of ``dist`` (action dimensions, gSDE's exploration matrices)
+    and holds a new projection layer as `ProjectedDistribution.projection`, with bound
+    ``min_entropy``. A distribution that is already projected is returned as it is.
+
+    Args:
+        dist: a ``DiagGaussianDistribution``, ``StateDependentNoiseDistribution`` (without
+            squashing), ``CategoricalDistribution``, ``MultiCategoricalDistribution`` or
+            ``BernoulliDistribution``, of exactly these classes (as ``make_proba_distribution``
+            builds them), or a `ProjectedDistribution`.
+        min_entropy: $\beta$ in nats.
+        softmax_method: ``CategoricalDistribution``: ``"mixture"`` or ``"tempered"`` (required);
+            the products (``MultiCategorical``, ``Bernoulli``): ``None`` or ``"tempered"``, the
+            only projection defined for them; Gaussians: ignored.
+        exact: ``softmax_method="mixture"`` only (see
+            [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection]); ignored for
+            Gaussians.
+
+    Returns:
+        The projected distribution.
+
+    Raises:
+        ValueError: for another distribution class, a squashed gSDE distribution, or a soft-max
+            method that does not apply.
+    """
+    if isinstance(dist, ProjectedDistribution):
+        return dist
+    cls = _PROJECTED.get(type(dist))
+    if cls is None:
+        raise ValueError(
+            f"the entropy projection covers SB3's {', '.join(c.__name__ for c in _PROJECTED)}, "
+            f"got a {type(dist).__name__}: a policy with another distribution must give "
+            "self.action_dist a subclass of rl.distributions.ProjectedDistribution whose "
+            "proba_distribution enforces the bound"
+        )
+    if isinstance(dist, StateDependentNoiseDistribution) and dist.bijector is not None:
+        raise ValueError(
+            "squash_output=True is not supported: the entropy of tanh(N(mu, sigma^2)) has no "
+            "closed form, falls to -inf as sigma grows, and its maximum over sigma falls without "
+            "bound as |mu| grows, so no projection of the std guarantees H >= beta; use "
+            "squash_output=False (SB3 then clips actions to the Box bounds)"
+        )
+    projection = _projection_layer(dist, float(min_entropy), softmax_method, bool(exact))
+    twin = cls.__new__(cls)
+    twin.__dict__.update(dist.__dict__)
+    twin.projection = projection
+    return twin
