@@ -29,7 +29,11 @@ Two pieces:
   | ``policy/logit_spread`` | soft-max: mean of the largest minus the smallest logit |
   | ``policy/mixture_weight`` | the mixture's $\alpha$, mean over the states where it acts |
   | ``policy/inverse_temperature`` | the tempered projection's $s$, likewise |
-  | ``policy/kl_old_new`` | mean $\mathrm{KL}(\pi_{old}\|\pi_{new})$ of the last update |
+  | ``policy/kl_old_new`` | mean $\mathrm{KL}(\pi_{old}\|\pi_{new})$ of the last update (1) |
+
+  (1) The mean of SB3's ``kl_divergence``, the quantity TRPO bounds by ``target_kl``: per
+  state and action dimension for Gaussians and Bernoulli bits, per state (summed over the factors)
+  for ``MultiDiscrete``.
 
   Everything is computed on the states of the rollout (for ``kl_old_new``: the rollout the update
   was trained on), the same way for PPO and TRPO.
@@ -55,9 +59,15 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.distributions import CategoricalDistribution, kl_divergence
 
-from rl.policies import default_entropy_start
+from rl.distributions import ProjectedDistribution
+from rl.policies import ProjectedPolicyMixin
 
-__all__ = ["EntropyMetricsCallback", "EntropyScheduleCallback", "LinearEntropySchedule"]
+__all__ = [
+    "EntropyMetricsCallback",
+    "EntropyScheduleCallback",
+    "LinearEntropySchedule",
+    "rollout_observations",
+]
 
 
 @dataclass
@@ -69,7 +79,8 @@ class LinearEntropySchedule:
 
     Args:
         start: $\beta_{start}$ in nats; ``None`` is resolved by the callback at the first
-            ``learn`` ([`default_entropy_start()`][rl.policies.default_entropy_start]).
+            ``learn``
+            ([`initial_entropy_bound()`][rl.policies.ProjectedPolicyMixin.initial_entropy_bound]).
         end: $\beta_{end}$ in nats.
         end_iteration: the number of iterations to reach ``end`` (it is reached at iteration
             ``end_iteration - 1`` and kept); ``None``: the iterations of each ``learn`` call.
@@ -143,11 +154,24 @@ class LinearEntropySchedule:
         return value
 
 
-def _rollout_observations(model: Any) -> th.Tensor:
+def rollout_observations(model: Any) -> th.Tensor | dict[str, th.Tensor]:
+    """The observations of the model's rollout buffer as one batch ``[n_steps * n_envs, ...]``,
+    on the model's device: a tensor, or a dict of them for ``Dict`` observation spaces (SB3's
+    ``DictRolloutBuffer``). Images stay as stored (``uint8``); the policy normalises them.
+
+    Args:
+        model: an SB3 on-policy algorithm after a rollout.
+
+    Returns:
+        The observations, as the policy's ``get_distribution`` takes them.
+    """
     buf = model.rollout_buffer
     obs = buf.observations
     if isinstance(obs, dict):
-        raise ValueError("dict observations are not supported by the entropy metrics")
+        return {
+            key: th.as_tensor(value.reshape(-1, *buf.obs_shape[key]), device=model.device)
+            for key, value in obs.items()
+        }
     return th.as_tensor(obs.reshape(-1, *buf.obs_shape), device=model.device)
 
 
@@ -225,18 +249,18 @@ class EntropyMetricsCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         policy = self.model.policy
-        obs = _rollout_observations(self.model)
+        obs = rollout_observations(self.model)
         with th.no_grad():
             self._old_dist = copy.copy(policy.get_distribution(obs))
             self._old_obs = obs
-            if hasattr(policy, "entropy_stats"):
-                stats = policy.entropy_stats(obs)
+            if isinstance(self._old_dist, ProjectedDistribution):
+                stats = self._old_dist.entropy_stats()
                 entropy, raw = stats["entropy"], stats["entropy_unprojected"]
                 mask = stats["active"]
                 active = float(mask.float().mean())
-                bound: float | None = float(policy.min_entropy)
+                bound: float | None = self._old_dist.min_entropy
             else:
-                entropy = self._old_dist.entropy()
+                entropy = self._old_dist.entropy()  # None for squashed Gaussians (no closed form)
                 raw, active, bound, mask = entropy, None, None, None
                 stats = {}
                 logits = getattr(self._old_dist.distribution, "logits", None)
@@ -246,10 +270,10 @@ class EntropyMetricsCallback(BaseCallback):
             "iteration": len(self.history),
             "timesteps": int(self.model.num_timesteps),
             "min_entropy": bound,
-            "entropy": float(entropy.mean()),
-            "entropy_min": float(entropy.min()),
-            "entropy_unprojected": float(raw.mean()),
-            "entropy_unprojected_min": float(raw.min()),
+            "entropy": None if entropy is None else float(entropy.mean()),
+            "entropy_min": None if entropy is None else float(entropy.min()),
+            "entropy_unprojected": None if raw is None else float(raw.mean()),
+            "entropy_unprojected_min": None if raw is None else float(raw.min()),
             "active_fraction": active,
             "return_mean": float(np.mean(self._returns)) if self._returns else None,
             "n_episodes": len(self._returns),
@@ -268,16 +292,18 @@ class EntropyMetricsCallback(BaseCallback):
 class EntropyScheduleCallback(EntropyMetricsCallback):
     """Sets ``model.policy.min_entropy`` from a `LinearEntropySchedule` per rollout start.
 
-    Usable with any algorithm whose policy is a
-    [`ProjectedActorCriticPolicy`][rl.policies.ProjectedActorCriticPolicy]
-    (``PPO(ProjectedActorCriticPolicy, env).learn(n, callback=EntropyScheduleCallback(s))``);
+    Usable with any algorithm whose policy is entropy-projected
+    ([`ProjectedPolicyMixin`][rl.policies.ProjectedPolicyMixin], e.g.
+    ``PPO(ProjectedActorCriticPolicy, env).learn(n, callback=EntropyScheduleCallback(s))``);
     [`PPOInq`][rl.algos.PPOInq] / [`TRPOInq`][rl.algos.TRPOInq] add one per ``learn`` and keep the
     schedule (and the history) on the model, so both survive ``save``/``load``.
 
     Args:
         schedule: the schedule; ``start=None`` is resolved at the first ``learn`` by
-            [`default_entropy_start()`][rl.policies.default_entropy_start] (``Box``: the current
-            Gaussian's entropy; ``Discrete(n)``: ``0.99 log n``).
+            [`initial_entropy_bound()`][rl.policies.ProjectedPolicyMixin.initial_entropy_bound]
+            from the environments' first observations (``Box``: the current Gaussian's entropy;
+            gSDE: its smallest entropy over those observations; ``Discrete``, ``MultiDiscrete``,
+            ``MultiBinary``: 0.99 times the largest entropy).
         history: see `EntropyMetricsCallback`.
         verbose: SB3 verbosity.
     """
@@ -293,14 +319,13 @@ class EntropyScheduleCallback(EntropyMetricsCallback):
 
     def _on_training_start(self) -> None:
         policy = self.model.policy
-        if not hasattr(policy, "entropy_stats"):
+        if not isinstance(policy, ProjectedPolicyMixin):
             raise ValueError(
-                "EntropyScheduleCallback needs a ProjectedActorCriticPolicy, got "
-                f"{type(policy).__name__}"
+                "EntropyScheduleCallback needs an entropy-projected policy (ProjectedPolicyMixin, "
+                f"e.g. ProjectedActorCriticPolicy), got {type(policy).__name__}"
             )
         if self.schedule.start is None:
-            log_std = getattr(policy, "log_std", None)
-            self.schedule.start = default_entropy_start(policy.action_space, log_std)
+            self.schedule.start = policy.initial_entropy_bound(self.model._last_obs)
         per_iteration = self.model.n_steps * self.model.n_envs
         remaining = int(self.locals["total_timesteps"]) - int(self.model.num_timesteps)
         n_iterations = max(1, math.ceil(remaining / per_iteration))

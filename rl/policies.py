@@ -1,32 +1,37 @@
 r"""Stable-Baselines3 actor-critic policies with a hard entropy bound (Sec. 6, Eq. 7).
 
-`ProjectedActorCriticPolicy` is SB3's ``ActorCriticPolicy`` whose action distribution goes
-through an entropy projection of `projection_layers`, so that every distribution the policy
-produces satisfies
+`ProjectedPolicyMixin` turns any SB3 ``ActorCriticPolicy`` subclass into one whose every action
+distribution satisfies
 
 $$
 \mathcal H(\pi(\cdot|s)) \ge \beta \quad \text{for all } s \qquad (7)
 $$
 
-* ``Box`` actions: ``N(f(s), diag(sigma^2))`` with a state-independent log-std
-  $\lambda$ (SB3's ``log_std`` parameter). The std is
-  $\sigma_i = \exp(\max(\lambda_i, \lambda_i - h(\lambda, \beta)/d))$ (Prop. 2, Eq. 5), so
-  the entropy of the whole d-dimensional action distribution is at least $\beta$. As
-  $\lambda$ does not depend on s the projection is the same for every state; it is computed
-  once per call, through [`GaussianEntropyProjection`][projection_layers.GaussianEntropyProjection].
-* ``Discrete`` actions: the logits go through
-  [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection] (Sec. 6), one bound check
-  per state: where $\mathcal H(\mathrm{softmax}(f(s))) < \beta$ the distribution is mixed with the
-  uniform one, $\alpha r + (1-\alpha)/n$, $\alpha = (\log n - \beta)/(\log n - \mathcal H(r))$.
+($\mathcal H$ of the whole action distribution: summed over the dimensions of a Gaussian and
+over the factors of ``MultiDiscrete`` and ``MultiBinary`` actions). It swaps the policy's
+``action_dist`` for its projected twin of [`rl.distributions`][rl.distributions] (same network,
+same parameters; the projection sits in ``proba_distribution``), so rollouts (``forward``), PPO's
+``evaluate_actions`` and TRPO's ``get_distribution`` all see the projected distribution, and
+TRPO's Fisher-vector products differentiate twice through it.
 
-Rollouts (``forward``), PPO's ``evaluate_actions`` and TRPO's ``get_distribution`` all pass through
-`_get_action_dist_from_latent()`, so collection and both updates see
-the projected distribution; TRPO's Fisher-vector products differentiate twice through it. Each call
-builds a fresh ``torch.distributions`` object (TRPO keeps a shallow copy of the old one).
+The three policies of SB3's aliases, with SB3's own feature extractors:
 
-The bound $\beta$ is a float64 buffer of the projection module (saved, loaded and moved with
-the policy, not a parameter), exposed as the float property
-`min_entropy`.
+| alias | class | features extractor |
+|---|---|---|
+| ``"MlpPolicy"`` | `ProjectedActorCriticPolicy` | ``FlattenExtractor`` |
+| ``"CnnPolicy"`` | `ProjectedActorCriticCnnPolicy` | ``NatureCNN`` |
+| ``"MultiInputPolicy"`` | `ProjectedMultiInputActorCriticPolicy` | ``CombinedExtractor`` |
+
+(each the projected version of SB3's ``ActorCriticPolicy``, ``ActorCriticCnnPolicy``,
+``MultiInputActorCriticPolicy``).
+
+Any other ``ActorCriticPolicy`` subclass gets the projection from `projected_policy_class()`.
+
+The bound $\beta$ is a float64 buffer of the projection layer ``action_projection`` (saved, loaded
+and moved with the policy, not a parameter), exposed as the float property `min_entropy`.
+
+`DEFAULT_SOFTMAX_METHOD` is the projection of ``Discrete`` policies unless ``softmax_method``
+says otherwise; products of categoricals and Bernoullis always use the tempered one.
 """
 
 from __future__ import annotations
@@ -34,31 +39,57 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.distributions import (
-    CategoricalDistribution,
-    DiagGaussianDistribution,
-    Distribution,
+from stable_baselines3.common.distributions import Distribution
+from stable_baselines3.common.policies import (
+    ActorCriticCnnPolicy,
+    ActorCriticPolicy,
+    MultiInputActorCriticPolicy,
 )
-from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
-from torch.distributions import Normal
+from torch import nn
 
-from projection_layers import GaussianEntropyProjection, SoftmaxEntropyProjection
-from projection_layers.functional import (
-    gaussian_entropy_log_std,
-    softmax_entropy,
-    softmax_projected_logits,
-    tempered_temperature,
+from projection_layers.functional import METHODS, gaussian_entropy_log_std
+from rl.distributions import (
+    ProjectedDiagGaussianDistribution,  # noqa: F401  (importable from here, as before)
+    ProjectedDistribution,
+    ProjectedStateDependentNoiseDistribution,
+    max_entropy,
+    projected_distribution,
 )
 
 __all__ = [
+    "DEFAULT_SOFTMAX_METHOD",
+    "ProjectedActorCriticCnnPolicy",
     "ProjectedActorCriticPolicy",
-    "ProjectedDiagGaussianDistribution",
+    "ProjectedMultiInputActorCriticPolicy",
+    "ProjectedPolicyMixin",
     "default_entropy_end",
     "default_entropy_start",
+    "projected_policy_class",
 ]
+
+DEFAULT_SOFTMAX_METHOD = "mixture"
+"""The soft-max projection of ``Discrete`` policies when ``softmax_method`` is not given: the
+paper's mixture with the uniform distribution (Sec. 6). ``"tempered"`` is the alternative (see
+[`tempered`][projection_layers.tempered]); ``MultiDiscrete`` and ``MultiBinary`` always use it."""
+
+_PRODUCT_SPACES = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
+
+
+def _check_action_space(action_space: spaces.Space) -> None:
+    if not isinstance(action_space, (spaces.Box, *_PRODUCT_SPACES)):
+        raise ValueError(
+            "action_space must be Box, Discrete, MultiDiscrete or MultiBinary for an "
+            f"entropy-projected policy, got {type(action_space).__name__}"
+        )
+    if isinstance(action_space, spaces.MultiDiscrete) and action_space.nvec.ndim != 1:
+        raise ValueError(
+            f"action_space MultiDiscrete must have a flat nvec, got shape {action_space.nvec.shape}"
+            " (SB3's MultiCategoricalDistribution splits one vector of logits)"
+        )
 
 
 def default_entropy_end(
@@ -66,163 +97,160 @@ def default_entropy_end(
 ) -> float:
     r"""The default final (and, for the policy alone, constant) entropy bound.
 
-    * ``Discrete(n)``: 0.0, i.e. no constraint (every soft-max distribution has entropy >= 0);
-      a schedule that ends there releases the constraint at its last iteration.
-    * ``Box`` with d dimensions: the entropy of a Gaussian whose std is ``std_ratio`` (a tenth)
-      times the initial one in every dimension,
+    * ``Discrete``, ``MultiDiscrete``, ``MultiBinary``: 0.0, i.e. no constraint (every
+      distribution on a finite set has entropy >= 0); a schedule that ends there releases the
+      constraint at its last iteration.
+    * ``Box`` with d dimensions (also with gSDE): the entropy of a Gaussian whose std is
+      ``std_ratio`` (a tenth) times ``exp(log_std_init)`` in every dimension,
       $\tfrac d2\log(2\pi e) + d\,(\text{log\_std\_init} + \log\text{std\_ratio})$
       (``-0.88`` for ``d = 1`` and ``log_std_init = 0``).
 
     Args:
-        action_space: a ``Discrete`` or ``Box`` space.
+        action_space: a ``Box``, ``Discrete``, ``MultiDiscrete`` or ``MultiBinary`` space.
         log_std_init: the policy's initial log-std (``Box`` only).
         std_ratio: the final std over the initial one (``Box`` only), in ``(0, inf)``.
 
     Returns:
         The bound, in nats.
+
+    Raises:
+        ValueError: for another space or ``std_ratio <= 0``.
     """
-    if isinstance(action_space, spaces.Discrete):
+    _check_action_space(action_space)
+    if isinstance(action_space, _PRODUCT_SPACES):
         return 0.0
-    if isinstance(action_space, spaces.Box):
-        if not std_ratio > 0:
-            raise ValueError(f"std_ratio must be in (0, inf), got {std_ratio}")
-        d = int(math.prod(action_space.shape))
-        log_std = th.full((d,), float(log_std_init) + math.log(std_ratio), dtype=th.float64)
-        return float(gaussian_entropy_log_std(log_std))
-    raise ValueError(f"action_space must be Discrete or Box, got {type(action_space).__name__}")
+    if not std_ratio > 0:
+        raise ValueError(f"std_ratio must be in (0, inf), got {std_ratio}")
+    d = int(math.prod(action_space.shape))
+    log_std = th.full((d,), float(log_std_init) + math.log(std_ratio), dtype=th.float64)
+    return float(gaussian_entropy_log_std(log_std))
 
 
 def default_entropy_start(action_space: spaces.Space, log_std: th.Tensor | None = None) -> float:
-    r"""The default first bound of a schedule: (about) the entropy of the initial policy.
+    r"""The default first bound of a schedule: (just below) the entropy of the initial policy.
 
-    * ``Discrete(n)``: $0.99 \log n$. The initial soft-max policy is uniform up to the
-      0.01-gain initialisation of SB3's action layer, so its entropy is $\log n$ to float
-      precision; the bound sits 1% below it because at exactly $\log n$ the projected
-      policy is uniform for every parameter value and its gradient vanishes (TRPO then divides
-      by zero).
-    * ``Box``: the entropy of the Gaussian with log-std ``log_std`` (the policy's current, i.e.
-      initial, log-std), $\tfrac d2\log(2\pi e) + \sum_i \log\sigma_i$.
+    * ``Discrete(n)``, ``MultiDiscrete(nvec)``, ``MultiBinary(n)``: 0.99 times the largest
+      entropy, $0.99 \log n$, $0.99 \sum_g \log n_g$, $0.99\, n \log 2$. The initial policy is
+      uniform up to the 0.01-gain initialisation of SB3's action layer, so its entropy is the
+      maximum to float precision; the bound sits 1% below it because at the maximum the projected
+      policy is uniform for every parameter value and its gradient vanishes (TRPO then divides by
+      zero).
+    * ``Box``: the entropy of the Gaussian with log-std ``log_std`` ``[d]`` (the policy's current,
+      i.e. initial, log-std), $\tfrac d2\log(2\pi e) + \sum_i \log\sigma_i$. (With gSDE the std
+      depends on the state: see `ProjectedPolicyMixin.initial_entropy_bound`.)
 
     Args:
-        action_space: a ``Discrete`` or ``Box`` space.
-        log_std: the policy's log-std parameter (``Box`` only).
+        action_space: a ``Box``, ``Discrete``, ``MultiDiscrete`` or ``MultiBinary`` space.
+        log_std: the policy's log-std parameter ``[d]`` (``Box`` only).
 
     Returns:
         The bound, in nats.
+
+    Raises:
+        ValueError: for another space, or a ``Box`` without a ``[d]`` log-std.
     """
+    _check_action_space(action_space)
+    if isinstance(action_space, _PRODUCT_SPACES):
+        return 0.99 * max_entropy(action_space)
+    if log_std is None or log_std.dim() != 1:
+        raise ValueError(
+            "log_std [d] is required for Box action spaces (gSDE's std depends on the state: use "
+            "the policy's initial_entropy_bound(obs))"
+        )
+    return float(gaussian_entropy_log_std(log_std.detach()))
+
+
+def _resolve_softmax_method(action_space: spaces.Space, softmax_method: str | None) -> str | None:
+    if softmax_method is not None and softmax_method not in METHODS:
+        raise ValueError(
+            f"softmax_method must be one of {list(METHODS)} or None, got {softmax_method!r}"
+        )
     if isinstance(action_space, spaces.Discrete):
-        return 0.99 * math.log(int(action_space.n))
-    if isinstance(action_space, spaces.Box):
-        if log_std is None:
-            raise ValueError("log_std is required for Box action spaces")
-        return float(gaussian_entropy_log_std(log_std.detach()))
-    raise ValueError(f"action_space must be Discrete or Box, got {type(action_space).__name__}")
+        return DEFAULT_SOFTMAX_METHOD if softmax_method is None else softmax_method
+    if isinstance(action_space, spaces.MultiDiscrete | spaces.MultiBinary):
+        return "tempered" if softmax_method is None else softmax_method
+    return softmax_method  # Box: not used
 
 
-class ProjectedDiagGaussianDistribution(DiagGaussianDistribution):
-    """SB3's diagonal Gaussian (``DiagGaussianDistribution(action_dim)``), parameterised by the
-    (projected) std instead of the log-std."""
+class ProjectedPolicyMixin:
+    r"""Makes an SB3 ``ActorCriticPolicy`` subclass satisfy $\mathcal H(\pi(\cdot|s)) \ge \beta$
+    (Eq. 7) in every state; list it first among the bases:
+    ``class MyProjected(ProjectedPolicyMixin, MyActorCriticPolicy)`` (or use
+    `projected_policy_class()`).
 
-    def proba_distribution(  # type: ignore[override]
-        self, mean_actions: th.Tensor, std: th.Tensor
-    ) -> ProjectedDiagGaussianDistribution:
-        """Build a fresh ``Normal(mean_actions, std)`` (``std [d]`` broadcasts over states).
-
-        Args:
-            mean_actions: means ``[batch, d]``.
-            std: projected standard deviations ``[d]`` or ``[batch, d]``.
-
-        Returns:
-            ``self``, holding the new ``torch.distributions.Normal``.
-        """
-        self.distribution = Normal(mean_actions, std.expand_as(mean_actions))
-        return self
-
-    def actions_from_params(  # type: ignore[override]
-        self, mean_actions: th.Tensor, std: th.Tensor, deterministic: bool = False
-    ) -> th.Tensor:
-        self.proba_distribution(mean_actions, std)
-        return self.get_actions(deterministic=deterministic)
-
-    def log_prob_from_params(  # type: ignore[override]
-        self, mean_actions: th.Tensor, std: th.Tensor
-    ) -> tuple[th.Tensor, th.Tensor]:
-        actions = self.actions_from_params(mean_actions, std)
-        return actions, self.log_prob(actions)
-
-
-class ProjectedActorCriticPolicy(ActorCriticPolicy):
-    r"""``ActorCriticPolicy`` whose distributions satisfy $\mathcal H \ge \beta$ (Eq. 7).
-
-    Takes every argument of SB3's ``ActorCriticPolicy`` plus ``min_entropy``. Used alone
+    Takes every argument of the policy it is mixed into plus the keywords below. After the base
+    class has built its networks, ``action_dist`` is replaced by its projected twin
+    ([`projected_distribution()`][rl.distributions.projected_distribution]) and the projection
+    layer becomes the submodule ``action_projection``. Used alone
     (``PPO(ProjectedActorCriticPolicy, env)``) the bound stays constant; [`PPOInq`][rl.algos.PPOInq]
     / [`TRPOInq`][rl.algos.TRPOInq] (or
     [`EntropyScheduleCallback`][rl.callbacks.EntropyScheduleCallback]) lower it every iteration.
 
+    What a custom subclass must provide: an ``action_dist`` of one of SB3's five distribution
+    classes (as ``make_proba_distribution`` builds them) or a
+    [`ProjectedDistribution`][rl.distributions.ProjectedDistribution] of its own, and a
+    ``_get_action_dist_from_latent`` (SB3's, or an override) that builds the distribution with
+    ``self.action_dist.proba_distribution(...)``. Anything else raises ``ValueError``.
+
     Args:
         observation_space: observation space.
-        action_space: ``Discrete`` or ``Box`` (other action spaces raise ``ValueError``).
+        action_space: ``Box``, ``Discrete``, ``MultiDiscrete`` or ``MultiBinary``.
         lr_schedule: learning-rate schedule.
+        *args: positional arguments of the base policy.
         min_entropy: the bound $\beta$ in nats (entropy of the whole action distribution);
-            ``None`` uses `default_entropy_end()`. For ``Discrete(n)`` it must be
-            $\le \log n$.
-        softmax_method: ``Discrete`` only: the soft-max projection,
-            ``"mixture"`` (the paper's mixture with the uniform distribution, Sec. 6) or
-            ``"tempered"`` ($\operatorname{softmax}(s z)$, the KL projection onto the bound,
-            which cannot saturate behind a mixture; see
-            [`tempered`][projection_layers.tempered]).
-        exact: ``softmax_method="mixture"`` only: mix with the uniform distribution so that the
-            entropy lands exactly on the bound where it is active
-            (``SoftmaxEntropyProjection(exact=True)``) instead of the closed form of Sec. 6,
-            which lands inside. (For ``Box`` Prop. 2 is already on the boundary; the flag
-            changes nothing there.)
-        **kwargs: keyword arguments of ``ActorCriticPolicy`` (``net_arch``, ``activation_fn``,
-            ``ortho_init``, ``log_std_init``, ...); ``use_sde=True`` (and hence
-            ``squash_output=True``) is rejected.
+            ``None`` uses `default_entropy_end()`. At most the largest entropy of the space:
+            $\log n$ (``Discrete(n)``), $\sum_g \log n_g$ (``MultiDiscrete``), $n \log 2$
+            (``MultiBinary(n)``); any finite value for ``Box``.
+        softmax_method: the soft-max projection. ``Discrete``: ``"mixture"`` (the paper's mixture
+            with the uniform distribution, Sec. 6) or ``"tempered"``
+            ($\operatorname{softmax}(s z)$, the KL projection onto the bound, which cannot
+            saturate behind a mixture; see [`tempered`][projection_layers.tempered]); ``None``:
+            `DEFAULT_SOFTMAX_METHOD`. ``MultiDiscrete``/``MultiBinary``: ``None`` or
+            ``"tempered"``, the only one defined for products (``"mixture"`` raises). ``Box``:
+            not used.
+        exact: ``Discrete`` with the mixture only: mix so that the entropy lands exactly on the
+            bound where it is active (``SoftmaxEntropyProjection(exact=True)``) instead of the
+            closed form of Sec. 6, which lands inside; ``True`` raises for ``MultiDiscrete`` and
+            ``MultiBinary``. (For ``Box`` Prop. 2 is already on the boundary; the flag changes
+            nothing there.)
+        **kwargs: keyword arguments of the base policy (``net_arch``, ``activation_fn``,
+            ``ortho_init``, ``log_std_init``, ``use_sde``, ``features_extractor_class``, ...);
+            ``squash_output=True`` is rejected (see [`rl.distributions`][rl.distributions]).
 
     Raises:
-        ValueError: for ``use_sde=True``, an unsupported action space, or a bound out of range.
+        ValueError: for an unsupported action space, ``squash_output=True``, a bound out of
+            range, a soft-max method that does not apply, or a base policy that does not provide
+            what is listed above.
     """
 
-    action_projection: GaussianEntropyProjection | SoftmaxEntropyProjection
+    action_dist: ProjectedDistribution
+    action_projection: nn.Module
+    action_space: spaces.Space
+    log_std_init: float
 
     def __init__(
         self,
         observation_space: spaces.Space,
         action_space: spaces.Space,
         lr_schedule: Any,
-        *,
+        *args: Any,
         min_entropy: float | None = None,
-        softmax_method: str = "mixture",
+        softmax_method: str | None = None,
         exact: bool = False,
         **kwargs: Any,
     ) -> None:
-        if kwargs.get("use_sde", False):
-            raise ValueError(
-                "use_sde=True is not supported by ProjectedActorCriticPolicy: gSDE uses a "
-                "state-dependent noise distribution that the entropy projection does not cover; "
-                "use use_sde=False"
-            )
-        if not isinstance(action_space, spaces.Discrete | spaces.Box):
-            raise ValueError(
-                "action_space must be Discrete or Box for ProjectedActorCriticPolicy, got "
-                f"{type(action_space).__name__}"
-            )
-        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+        _check_action_space(action_space)
+        method = _resolve_softmax_method(action_space, softmax_method)
+        super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)  # type: ignore[call-arg]
         if min_entropy is None:
-            min_entropy = default_entropy_end(action_space, self.log_std_init)
+            min_entropy = default_entropy_end(action_space, getattr(self, "log_std_init", 0.0))
         self._check_min_entropy(min_entropy)
-        if isinstance(action_space, spaces.Box):
-            # same network and log_std parameter as SB3 builds; only the std is projected
-            self.action_dist = ProjectedDiagGaussianDistribution(self.action_dist.action_dim)
-            self.action_projection = GaussianEntropyProjection(float(min_entropy))
-        else:
-            self.action_projection = SoftmaxEntropyProjection(
-                float(min_entropy), exact=exact, method=softmax_method
-            )
-        self.softmax_method = softmax_method
+        self.action_dist = projected_distribution(
+            self.action_dist, float(min_entropy), method, exact
+        )
+        self.action_projection = self.action_dist.projection.to(self.device)  # type: ignore[attr-defined]
+        self.softmax_method = method
         self.exact = bool(exact)
-        self.action_projection.to(self.device)
 
     def _check_min_entropy(self, value: Any) -> None:
         try:
@@ -231,13 +259,12 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
             raise ValueError(f"min_entropy must be a float, got {value!r}") from None
         if not math.isfinite(value):
             raise ValueError(f"min_entropy must be finite, got {value}")
-        if isinstance(self.action_space, spaces.Discrete):
-            log_n = math.log(int(self.action_space.n))
-            if value > log_n:
-                raise ValueError(
-                    f"min_entropy must be <= log(n) = {log_n:.6g} for "
-                    f"Discrete({self.action_space.n}) (allowed range (-inf, log n]), got {value}"
-                )
+        top = max_entropy(self.action_space)
+        if value > top + 1e-12:
+            raise ValueError(
+                f"min_entropy must be <= {top:.6g}, the largest entropy of {self.action_space} "
+                f"(allowed range (-inf, {top:.6g}]), got {value}"
+            )
 
     @property
     def min_entropy(self) -> float:
@@ -250,109 +277,140 @@ class ProjectedActorCriticPolicy(ActorCriticPolicy):
         self.action_projection.min_entropy = float(value)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
+        data = super()._get_constructor_parameters()  # type: ignore[misc]
         data["min_entropy"] = self.min_entropy
         data["softmax_method"] = self.softmax_method
         data["exact"] = self.exact
         return data
 
     def _get_action_dist_from_latent(self, latent_pi: th.Tensor) -> Distribution:
-        r"""Projected action distribution for the actor's latent code.
-
-        Where the bound already holds in every state of the batch both projections are the
-        identity (Prop. 2: $h \ge 0$; Sec. 6: $\mathcal H(r) \ge \beta$), so the
-        layer is skipped; the shortcut gives the same values and (first and second) derivatives,
-        since the layers select the unprojected branch there (checked in ``tests``). Without a
-        graph (rollouts) the ``Box`` std is reused until ``log_std`` or the bound changes.
+        """The base policy's distribution, which its projected ``action_dist`` built (checked).
 
         Args:
             latent_pi: latent code of the actor ``[batch, latent_dim]``.
 
         Returns:
-            SB3 distribution holding a fresh ``Categorical`` (logits = projected log-probs) or
-            ``Normal`` (projected std).
+            The projected distribution, holding fresh ``torch.distributions`` objects.
+
+        Raises:
+            ValueError: if the base policy built a distribution that is not projected.
         """
-        out = self.action_net(latent_pi)
-        # (the dict lookups skip nn.Module.__getattr__: this runs once per environment step)
-        projection = self._modules["action_projection"]
-        beta = projection.min_entropy
-        if isinstance(self.action_dist, CategoricalDistribution):
-            logits = out
-            if beta > 0.0:  # every soft-max distribution has entropy >= 0
-                logits = softmax_projected_logits(out, beta, self.exact, self.softmax_method)
-            return self.action_dist.proba_distribution(action_logits=logits)
-        log_std = self._parameters["log_std"]
-        if log_std.requires_grad and th.is_grad_enabled():
-            std = self._projected_std(log_std, beta)
-        else:
-            # rollouts: the std is one for all states and only changes with an update (which
-            # bumps log_std's _version), a move (.to() swaps its data) or the bound, so it is
-            # computed once per rollout
-            key = (log_std._version, log_std.data_ptr(), beta)
-            cached = self.__dict__.get("_rollout_std")
-            if cached is None or cached[0] is not log_std or cached[1] != key:
-                with th.no_grad():
-                    std = self._projected_std(log_std, beta)
-                cached = self.__dict__["_rollout_std"] = (log_std, key, std)
-            std = cached[2]
-        return self.action_dist.proba_distribution(out, std)
-
-    def __getstate__(self) -> dict[str, Any]:
-        # a copy's log_std is a new tensor whose version counter starts again: drop the cache
-        state = self.__dict__.copy()
-        state.pop("_rollout_std", None)
-        return state
-
-    def _projected_std(self, log_std: th.Tensor, beta: float) -> th.Tensor:
-        """Prop. 2 for the state-independent ``log_std``; where the bound holds the layer is the
-        identity, so ``exp(log_std)`` is used (same values and derivatives)."""
-        raw_entropy = float(gaussian_entropy_log_std(log_std.detach()))
-        if raw_entropy >= beta:
-            return log_std.exp()
-        return self._modules["action_projection"](log_std, min_entropy=beta)
+        dist = super()._get_action_dist_from_latent(latent_pi)  # type: ignore[misc]
+        if not isinstance(dist, ProjectedDistribution):
+            raise ValueError(
+                f"{type(self).__name__}._get_action_dist_from_latent returned a "
+                f"{type(dist).__name__}, which is not projected: build it with "
+                "self.action_dist.proba_distribution(...), which enforces the entropy bound"
+            )
+        return dist
 
     def entropy_stats(self, obs: PyTorchObs) -> dict[str, th.Tensor]:
         """Per-state entropies before and after the projection (no gradient).
 
         Args:
-            obs: a batch of observations (already a tensor on the policy's device).
+            obs: a batch of observations (tensors on the policy's device; a dict of them for dict
+                observation spaces).
 
         Returns:
-            ``entropy`` (projected), ``entropy_unprojected`` and ``active`` (bool: the projection
-            changed the distribution, i.e. the unprojected entropy is below the bound), each
-            ``[batch]``; for ``Discrete`` actions also ``logit_spread`` (largest minus smallest
-            unprojected logit) and how far the projection moved: ``mixture_weight`` $\alpha$ of
-            the mixture (1 where inactive) or ``inverse_temperature`` $s$ of the tempered
-            projection (1 where inactive).
+            See
+            [`ProjectedDistribution.entropy_stats`][rl.distributions.ProjectedDistribution.entropy_stats].
         """
         with th.no_grad():
-            features = self.extract_features(obs)
-            if not self.share_features_extractor:
-                features = features[0]
-            latent_pi = self.mlp_extractor.forward_actor(features)
-            beta = self.min_entropy
-            extra: dict[str, th.Tensor] = {}
-            if isinstance(self.action_dist, CategoricalDistribution):
-                logits = self.action_net(latent_pi)
-                raw = softmax_entropy(logits)
-                log_p = self.action_projection(logits)
-                projected = -(log_p.exp() * log_p).sum(-1)
-                extra["logit_spread"] = logits.amax(-1) - logits.amin(-1)
-                if self.softmax_method == "tempered":
-                    extra["inverse_temperature"] = tempered_temperature(logits, beta)
-                else:  # p = alpha r + (1 - alpha) / n, read at the most likely action
-                    n = logits.shape[-1]
-                    top = logits.argmax(-1, keepdim=True)
-                    r_top = th.softmax(logits, -1).gather(-1, top).squeeze(-1)
-                    p_top = log_p.exp().gather(-1, top).squeeze(-1)
-                    gap = r_top - 1.0 / n
-                    alpha = (p_top - 1.0 / n) / th.where(gap > 0, gap, th.ones_like(gap))
-                    extra["mixture_weight"] = th.where(gap > 0, alpha, th.ones_like(alpha))
-            else:
-                batch = latent_pi.shape[0]
-                raw = gaussian_entropy_log_std(self.log_std.double()).expand(batch)
-                std = self.action_projection(self.log_std)
-                projected = gaussian_entropy_log_std(std.log()).expand(batch)
-            # compared in float64, as in _get_action_dist_from_latent
-            active = raw.double() < beta
-            return {"entropy": projected, "entropy_unprojected": raw, "active": active, **extra}
+            return self.get_distribution(obs).entropy_stats()  # type: ignore[attr-defined]
+
+    def initial_entropy_bound(
+        self, obs: np.ndarray | dict[str, np.ndarray] | PyTorchObs | None = None
+    ) -> float | None:
+        r"""The default first bound of a schedule for this policy (just below its entropy now).
+
+        `default_entropy_start()` of the action space, except with gSDE, whose std depends on
+        the state: there it is the smallest entropy of the policy over ``obs`` (the environments'
+        first observations, when a schedule starts), and ``None`` without ``obs``.
+
+        Args:
+            obs: a batch of observations (arrays or tensors), for gSDE.
+
+        Returns:
+            The bound in nats, or ``None`` (gSDE without observations).
+        """
+        if isinstance(self.action_dist, ProjectedStateDependentNoiseDistribution):
+            if obs is None:
+                return None
+            values = obs.values() if isinstance(obs, dict) else (obs,)
+            if not all(isinstance(v, th.Tensor) for v in values):
+                obs, _ = self.obs_to_tensor(obs)  # type: ignore[attr-defined]
+            return float(self.entropy_stats(obs)["entropy_unprojected"].min())
+        return default_entropy_start(self.action_space, getattr(self, "log_std", None))
+
+
+class ProjectedActorCriticPolicy(ProjectedPolicyMixin, ActorCriticPolicy):
+    r"""SB3's ``ActorCriticPolicy`` (``"MlpPolicy"``) with $\mathcal H(\pi(\cdot|s)) \ge \beta$
+    in every state; arguments and behaviour of `ProjectedPolicyMixin`.
+
+    * ``Box``: ``N(f(s), diag(sigma^2))`` with SB3's state-independent log-std $\lambda$ and
+      $\sigma_i = \exp(\max(\lambda_i, \lambda_i - h(\lambda, \beta)/d))$ (Prop. 2, Eq. 5),
+      computed once per call; with ``use_sde=True`` the same per state on gSDE's std.
+    * ``Discrete``: the logits go through
+      [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection] (Sec. 6) with one
+      bound check per call: where $\mathcal H(\mathrm{softmax}(f(s))) < \beta$ the distribution
+      is mixed with the uniform one, $\alpha r + (1-\alpha)/n$,
+      $\alpha = (\log n - \beta)/(\log n - \mathcal H(r))$ (or tempered).
+    * ``MultiDiscrete``, ``MultiBinary``: the factors are tempered with one shared temperature.
+    """
+
+
+class ProjectedActorCriticCnnPolicy(ProjectedPolicyMixin, ActorCriticCnnPolicy):
+    """SB3's ``ActorCriticCnnPolicy`` (``"CnnPolicy"``, ``NatureCNN`` features) with the entropy
+    bound of `ProjectedPolicyMixin`."""
+
+
+class ProjectedMultiInputActorCriticPolicy(ProjectedPolicyMixin, MultiInputActorCriticPolicy):
+    """SB3's ``MultiInputActorCriticPolicy`` (``"MultiInputPolicy"``, ``CombinedExtractor``
+    features, for ``Dict`` observations) with the entropy bound of `ProjectedPolicyMixin`."""
+
+
+_CANONICAL: dict[type, type[ProjectedPolicyMixin]] = {
+    ActorCriticPolicy: ProjectedActorCriticPolicy,
+    ActorCriticCnnPolicy: ProjectedActorCriticCnnPolicy,
+    MultiInputActorCriticPolicy: ProjectedMultiInputActorCriticPolicy,
+}
+_DERIVED: dict[type, type[ProjectedPolicyMixin]] = {}
+
+
+def projected_policy_class(policy_class: type) -> type[ProjectedPolicyMixin]:
+    """The entropy-projected version of an ``ActorCriticPolicy`` subclass.
+
+    Projected classes are returned as they are, SB3's three policies map to
+    `ProjectedActorCriticPolicy`, `ProjectedActorCriticCnnPolicy` and
+    `ProjectedMultiInputActorCriticPolicy`, and any other subclass ``P`` to a class
+    ``ProjectedP(ProjectedPolicyMixin, P)``, built once per ``P``.
+
+    Args:
+        policy_class: an ``ActorCriticPolicy`` subclass.
+
+    Returns:
+        A subclass of `ProjectedPolicyMixin` and of ``policy_class``.
+
+    Raises:
+        ValueError: if ``policy_class`` is not an ``ActorCriticPolicy`` subclass.
+    """
+    if not (isinstance(policy_class, type) and issubclass(policy_class, ActorCriticPolicy)):
+        raise ValueError(
+            "policy must be an ActorCriticPolicy subclass (or 'MlpPolicy', 'CnnPolicy', "
+            f"'MultiInputPolicy') for the entropy projection, got {policy_class!r}"
+        )
+    if issubclass(policy_class, ProjectedPolicyMixin):
+        return policy_class
+    if policy_class in _CANONICAL:
+        return _CANONICAL[policy_class]
+    if policy_class not in _DERIVED:
+        _DERIVED[policy_class] = type(
+            f"Projected{policy_class.__name__}",
+            (ProjectedPolicyMixin, policy_class),
+            {
+                "__module__": policy_class.__module__,
+                "__doc__": f"{policy_class.__name__} with the entropy bound of "
+                "rl.policies.ProjectedPolicyMixin.",
+            },
+        )
+    return _DERIVED[policy_class]

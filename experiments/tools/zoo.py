@@ -65,8 +65,8 @@ class ZooEntropySchedule(EntropyScheduleCallback):
             in force.
         end: $\beta$ of the last iteration; ``None``: from ``end_std_ratio`` if given,
             else [`default_entropy_end()`][rl.policies.default_entropy_end].
-        end_std_ratio: ``Box`` actions only: end at the entropy of a Gaussian whose std is this
-            times the policy's current std in every dimension, in ``(0, 1]``.
+        end_std_ratio: ``Box`` actions without gSDE only: end at the entropy of a Gaussian whose
+            std is this times the policy's current std in every dimension, in ``(0, 1]``.
         verbose: SB3 verbosity.
 
     Raises:
@@ -96,10 +96,12 @@ class ZooEntropySchedule(EntropyScheduleCallback):
         if self._end is not None:
             return self._end
         if self._end_std_ratio is not None:
-            if not isinstance(policy.action_space, spaces.Box):
+            if not isinstance(policy.action_space, spaces.Box) or getattr(policy, "use_sde", False):
                 raise ValueError(
-                    "end_std_ratio needs Box actions, got "
-                    f"{type(policy.action_space).__name__}; give end instead"
+                    "end_std_ratio needs Box actions with a state-independent std (not gSDE), "
+                    f"got {type(policy.action_space).__name__}"
+                    f"{' with use_sde=True' if getattr(policy, 'use_sde', False) else ''}; "
+                    "give end instead"
                 )
             log_std = policy.log_std.detach() + math.log(self._end_std_ratio)
             return float(gaussian_entropy_log_std(log_std))

@@ -7,7 +7,8 @@ from gymnasium import spaces
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.envs import IdentityEnvMultiBinary, IdentityEnvMultiDiscrete
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 
 import rl
 import rl.envs  # noqa: F401  (registers BitFlip-v0)
@@ -240,16 +241,31 @@ def test_aliases_defaults_and_rejections():
     assert rl.PPOInq is PPOInq and rl.TRPOInq is TRPOInq
     assert issubclass(PPOInq, PPO) and issubclass(TRPOInq, TRPO)
     for cls in (PPOInq, TRPOInq):
-        with pytest.raises(ValueError, match="use_sde"):
-            cls("MlpPolicy", "Pendulum-v1", use_sde=True)
-        with pytest.raises(ValueError, match="ProjectedActorCriticPolicy"):
-            cls(ActorCriticPolicy, "CartPole-v1")
+        with pytest.raises(ValueError, match="squash_output"):
+            cls("MlpPolicy", "Pendulum-v1", use_sde=True, policy_kwargs={"squash_output": True})
+        with pytest.raises(ValueError, match="ActorCriticPolicy subclass"):
+            cls(BasePolicy, "CartPole-v1")
+        # SB3's own policy class is made projected; policy_class stays what was given
+        model = cls(ActorCriticPolicy, "CartPole-v1", n_steps=64, batch_size=64)
+        assert type(model.policy) is ProjectedActorCriticPolicy
+        assert model.policy_class is ActorCriticPolicy
+        assert set(cls.policy_aliases) == {"MlpPolicy", "CnnPolicy", "MultiInputPolicy"}
         with pytest.raises(ValueError, match="entropy_end"):
             cls("MlpPolicy", "CartPole-v1", entropy_end=float("nan"))
         with pytest.raises(ValueError, match="entropy_start"):
             cls("MlpPolicy", "CartPole-v1", entropy_start=0.7)  # > log 2
     with pytest.raises(ValueError, match="entropy_start"):  # TRPO: log n has no gradient
         TRPOInq("MlpPolicy", "CartPole-v1", entropy_start=math.log(2))
+    with pytest.raises(ValueError, match="entropy_start"):  # likewise for products
+        TRPOInq("MlpPolicy", IdentityEnvMultiBinary(3), entropy_start=3 * math.log(2))
+    with pytest.raises(ValueError, match="entropy_end"):
+        PPOInq("MlpPolicy", IdentityEnvMultiDiscrete(3), entropy_end=math.log(9) + 0.1)
+    md = PPOInq("MlpPolicy", IdentityEnvMultiDiscrete(3), n_steps=64, batch_size=64)
+    assert md.entropy_schedule.start == pytest.approx(0.99 * math.log(9))
+    assert md.entropy_schedule.end == 0.0
+    sde = PPOInq("MlpPolicy", "Pendulum-v1", use_sde=True, n_steps=64, batch_size=64)
+    assert sde.entropy_schedule.start is None  # resolved from the first observations by learn
+    assert sde.entropy_schedule.end == pytest.approx(box.entropy_schedule.end)
     PPOInq("MlpPolicy", "CartPole-v1", entropy_start=math.log(2), n_steps=64, batch_size=64)
 
 

@@ -7,14 +7,26 @@ import pytest
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.distributions import kl_divergence
+from stable_baselines3.common.policies import ActorCriticPolicy
 
-from projection_layers import GaussianEntropyProjection, SoftmaxEntropyProjection
-from projection_layers.functional import LOG_2PI_E
+import rl.policies
+from projection_layers import (
+    BernoulliEntropyProjection,
+    GaussianEntropyProjection,
+    SoftmaxEntropyProjection,
+)
+from projection_layers.functional import LOG_2PI_E, bernoulli_entropy, softmax_entropy
+from rl.distributions import max_entropy
 from rl.policies import (
+    DEFAULT_SOFTMAX_METHOD,
+    ProjectedActorCriticCnnPolicy,
     ProjectedActorCriticPolicy,
+    ProjectedMultiInputActorCriticPolicy,
+    ProjectedPolicyMixin,
     default_entropy_end,
     default_entropy_start,
     gaussian_entropy_log_std,
+    projected_policy_class,
 )
 
 torch.set_num_threads(1)
@@ -22,6 +34,8 @@ torch.set_num_threads(1)
 OBS = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
 DISCRETE = spaces.Discrete(4)
 BOX = spaces.Box(-2.0, 2.0, (2,), dtype=np.float32)
+MULTI_DISCRETE = spaces.MultiDiscrete([3, 4])
+MULTI_BINARY = spaces.MultiBinary(3)
 
 
 def make(action_space, min_entropy=None, **kwargs):
@@ -190,19 +204,26 @@ def test_bad_bounds_rejected(value):
 
 
 def test_unsupported_options_rejected():
-    with pytest.raises(ValueError, match="use_sde"):
-        make(BOX, use_sde=True)
+    with pytest.raises(ValueError, match="squash_output"):
+        make(BOX, use_sde=True, squash_output=True)
     with pytest.raises(ValueError, match="action_space"):
-        make(spaces.MultiDiscrete([2, 3]))
-    with pytest.raises(ValueError, match="action_space"):
-        make(spaces.MultiBinary(3))
+        make(spaces.Tuple([DISCRETE, DISCRETE]))
     with pytest.raises(ValueError, match="min_entropy"):
         make(DISCRETE, 2.0)
+    with pytest.raises(ValueError, match="min_entropy"):
+        make(spaces.MultiDiscrete([2, 3]), math.log(6) + 0.01)
+    with pytest.raises(ValueError, match="min_entropy"):
+        make(spaces.MultiBinary(3), 3 * math.log(2) + 0.01)
+    with pytest.raises(ValueError, match="softmax_method"):
+        make(DISCRETE, softmax_method="softer")
 
 
 def test_defaults():
     assert default_entropy_end(DISCRETE) == 0.0
     assert default_entropy_start(DISCRETE) == pytest.approx(0.99 * math.log(4))
+    assert default_entropy_end(MULTI_DISCRETE) == 0.0 == default_entropy_end(MULTI_BINARY)
+    assert default_entropy_start(MULTI_DISCRETE) == pytest.approx(0.99 * math.log(12))
+    assert default_entropy_start(MULTI_BINARY) == pytest.approx(0.99 * 3 * math.log(2))
     d = 2
     assert default_entropy_end(BOX, 0.0) == pytest.approx(0.5 * d * LOG_2PI_E - d * math.log(10))
     assert default_entropy_start(BOX, torch.zeros(2)) == pytest.approx(0.5 * d * LOG_2PI_E)
@@ -278,3 +299,124 @@ def test_rollout_std_follows_updates_and_bound():
 def rollout_scale_of(policy, obs):
     with torch.no_grad():
         return policy.get_distribution(obs).distribution.scale[0].clone()
+
+
+@pytest.mark.parametrize(
+    ("space", "sizes"), [(MULTI_DISCRETE, (3, 4)), (MULTI_BINARY, None)], ids=["md", "mb"]
+)
+def test_products_bound_on_the_whole_action_distribution(space, sizes):
+    top = max_entropy(space)
+    policy = make(space, 0.8 * top)
+    sharpen(policy, 300.0)
+    obs = obs_batch()
+    dist = policy.get_distribution(obs)
+    if sizes is None:
+        logits = dist.distribution.logits
+        assert BernoulliEntropyProjection(0.8 * top).feasible(logits).all()
+        raw_logits = policy.action_net(policy.mlp_extractor.forward_actor(obs))
+        raw = bernoulli_entropy(raw_logits)
+    else:
+        logits = torch.cat([d.logits for d in dist.distribution], -1)
+        layer = SoftmaxEntropyProjection(0.8 * top, method="tempered", sizes=sizes)
+        assert layer.feasible(logits).all()
+        raw = softmax_entropy(policy.action_net(policy.mlp_extractor.forward_actor(obs)), sizes)
+    stats = policy.entropy_stats(obs)
+    torch.testing.assert_close(stats["entropy_unprojected"], raw)
+    assert 0 < stats["active"].float().mean() <= 1
+    active = stats["active"]
+    # the shared temperature lands on the bound of the total entropy where active
+    assert (dist.entropy()[active] - 0.8 * top).abs().max() < 1e-5
+    assert policy.softmax_method == "tempered" and policy.min_entropy == pytest.approx(0.8 * top)
+    assert make(space).min_entropy == 0.0
+
+
+def test_softmax_method_default_is_one_constant(monkeypatch):
+    assert make(DISCRETE).action_projection.method == DEFAULT_SOFTMAX_METHOD
+    monkeypatch.setattr(rl.policies, "DEFAULT_SOFTMAX_METHOD", "tempered")
+    policy = make(DISCRETE, 0.5)
+    assert policy.action_projection.method == "tempered"
+    # the resolved method is saved, so a saved policy loads with the method it was trained with
+    assert policy._get_constructor_parameters()["softmax_method"] == "tempered"
+    assert make(DISCRETE, softmax_method="mixture").action_projection.method == "mixture"
+    for space in (MULTI_DISCRETE, MULTI_BINARY):  # products: the tempered projection only
+        assert make(space, softmax_method="tempered").softmax_method == "tempered"
+        with pytest.raises(ValueError, match="single categorical"):
+            make(space, softmax_method="mixture")
+        with pytest.raises(ValueError, match="exact"):
+            make(space, exact=True)
+
+
+def test_cnn_and_multi_input_policies_use_sb3_extractors():
+    from stable_baselines3.common.torch_layers import CombinedExtractor, NatureCNN
+
+    image = spaces.Box(0, 255, (1, 36, 36), dtype=np.uint8)
+    cnn = ProjectedActorCriticCnnPolicy(image, DISCRETE, lambda _: 3e-4, min_entropy=math.log(4))
+    assert isinstance(cnn.features_extractor, NatureCNN)
+    dict_space = spaces.Dict({"img": image, "vec": OBS, "bits": spaces.MultiBinary(2)})
+    multi = ProjectedMultiInputActorCriticPolicy(dict_space, BOX, lambda _: 3e-4, min_entropy=3.5)
+    assert isinstance(multi.features_extractor, CombinedExtractor)
+    for policy, space in ((cnn, image), (multi, dict_space)):
+        space.seed(0)
+        batch = [space.sample() for _ in range(8)]
+        if isinstance(space, spaces.Dict):
+            obs = {k: torch.as_tensor(np.stack([b[k] for b in batch])) for k in space}
+        else:
+            obs = torch.as_tensor(np.stack(batch))
+        dist = policy.get_distribution(obs)
+        assert (dist.entropy() >= policy.min_entropy - 1e-5).all()
+        assert policy.entropy_stats(obs)["active"].all()  # both bounds bind (above the start)
+
+
+class _OwnHead(ActorCriticPolicy):
+    """A custom policy whose distribution is built by its own override (through action_dist)."""
+
+    def _get_action_dist_from_latent(self, latent_pi):
+        return self.action_dist.proba_distribution(action_logits=2.0 * self.action_net(latent_pi))
+
+
+class _OwnDistribution(ActorCriticPolicy):
+    """Builds an SB3 distribution of its own, past the projected action_dist."""
+
+    def _get_action_dist_from_latent(self, latent_pi):
+        from stable_baselines3.common.distributions import CategoricalDistribution
+
+        return CategoricalDistribution(4).proba_distribution(self.action_net(latent_pi))
+
+
+def test_custom_policies_get_the_projection_or_a_clear_error():
+    cls = projected_policy_class(_OwnHead)
+    assert issubclass(cls, _OwnHead) and issubclass(cls, ProjectedPolicyMixin)
+    assert projected_policy_class(_OwnHead) is cls and projected_policy_class(cls) is cls
+    assert projected_policy_class(ActorCriticPolicy) is ProjectedActorCriticPolicy
+    torch.manual_seed(0)
+    policy = cls(OBS, DISCRETE, lambda _: 3e-4, min_entropy=1.2)
+    sharpen(policy)
+    obs = obs_batch()
+    assert policy.entropy_stats(obs)["active"].any()
+    assert (
+        SoftmaxEntropyProjection(1.2)
+        .feasible(policy.get_distribution(obs).distribution.logits)
+        .all()
+    )
+    bad = projected_policy_class(_OwnDistribution)(OBS, DISCRETE, lambda _: 3e-4)
+    with pytest.raises(ValueError, match=r"not projected.*self\.action_dist\.proba_distribution"):
+        bad.get_distribution(obs)
+    with pytest.raises(ValueError, match="ActorCriticPolicy subclass"):
+        projected_policy_class(torch.nn.Module)
+
+
+def test_gsde_policy_bound_per_state_and_initial_bound():
+    policy = make(BOX, use_sde=True, log_std_init=-1.0)
+    obs = obs_batch()
+    raw = policy.entropy_stats(obs)["entropy_unprojected"]
+    assert raw.max() - raw.min() > 0.1  # the std depends on the state
+    start = policy.initial_entropy_bound(obs.numpy())
+    assert start == pytest.approx(raw.min().item())
+    assert policy.initial_entropy_bound() is None  # needs observations
+    policy.min_entropy = raw.median().item()
+    dist = policy.get_distribution(obs)
+    stats = dist.entropy_stats()
+    assert 0.3 < stats["active"].float().mean() < 0.7
+    assert GaussianEntropyProjection(policy.min_entropy).feasible(dist.distribution.scale).all()
+    action, _ = policy.predict(obs[0].numpy(), deterministic=True)
+    assert action.shape == (2,)
