@@ -9,6 +9,10 @@ and its per-iteration metrics. Steps/s are by process CPU time (one torch thread
 the work done; on a shared machine wall time mostly measures the other processes), with the
 wall-clock ratio beside it.
 
+``--envs`` takes gymnasium ids (``MlpPolicy``) and the cases of `CASES`, one per action or
+observation space beyond ``Box``/``Discrete``: gSDE, ``MultiDiscrete``, ``MultiBinary``, a
+GoalEnv-style dict observation (``MultiInputPolicy``) and images (``CnnPolicy``).
+
 By default the Inq variants use their default schedule (the bound falls from about the initial
 policy's entropy, so early updates hit it); ``--inactive`` sets a bound below every entropy
 (``entropy_start = entropy_end = -50``, the policy then only checks it), which isolates the fixed
@@ -19,6 +23,8 @@ Usage:
 ```
 python -m experiments.benchmarks.sb3 [--steps 10000] [--reps 3] [--envs CartPole-v1 Pendulum-v1]
                                 [--inactive]
+python -m experiments.benchmarks.sb3 --envs Pendulum-v1-gSDE MultiDiscrete MultiBinary \
+                                BitFlipping-dict FakeImage-cnn
 ```
 
 """
@@ -30,6 +36,7 @@ import os
 import platform
 import statistics
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -39,6 +46,32 @@ from experiments.studies.sb3_variants import make_variant
 PAIRS = ("PPO", "TRPO")
 
 
+def _sb3_env(name: str, **kwargs: Any) -> Callable[[], Any]:
+    def make() -> Any:
+        from stable_baselines3.common import envs
+
+        return getattr(envs, name)(**kwargs)
+
+    return make
+
+
+CASES: dict[str, tuple[Callable[[], Any], str, dict[str, Any]]] = {
+    "Pendulum-v1-gSDE": (lambda: "Pendulum-v1", "MlpPolicy", {"use_sde": True}),
+    "MultiDiscrete": (_sb3_env("IdentityEnvMultiDiscrete", dim=4), "MlpPolicy", {}),
+    "MultiBinary": (_sb3_env("IdentityEnvMultiBinary", dim=4), "MlpPolicy", {}),
+    "BitFlipping-dict": (_sb3_env("BitFlippingEnv", n_bits=4), "MultiInputPolicy", {}),
+    "FakeImage-cnn": (
+        _sb3_env("FakeImageEnv", screen_height=36, screen_width=36, n_channels=1),
+        "CnnPolicy",
+        {},
+    ),
+}
+"""Benchmark cases beyond gymnasium ids: ``name -> (env factory, policy, base-class kwargs)``.
+SB3's own test environments: ``IdentityEnvMultiDiscrete(4)`` (``MultiDiscrete([4, 4])``),
+``IdentityEnvMultiBinary(4)``, ``BitFlippingEnv(n_bits=4)`` (dict observations, ``Discrete(4)``
+actions), ``FakeImageEnv`` (36x36x1 images, ``Discrete(6)``); gSDE on Pendulum."""
+
+
 def time_learn(
     algo: str, env_id: str, steps: int, seed: int, inq_kwargs: dict[str, Any]
 ) -> tuple[float, float]:
@@ -46,7 +79,7 @@ def time_learn(
 
     Args:
         algo: a variant of [`ALGOS`][experiments.studies.sb3_variants.ALGOS].
-        env_id: a gymnasium id.
+        env_id: a gymnasium id or a name of `CASES`.
         steps: total timesteps.
         seed: seed of the algorithm.
         inq_kwargs: extra keyword arguments of an ``-Inq`` variant.
@@ -54,7 +87,10 @@ def time_learn(
     Returns:
         ``(cpu_seconds, wall_seconds)`` of ``learn``.
     """
-    model = make_variant(algo, env_id, seed=seed, inq_kwargs=inq_kwargs)
+    make_env, policy, kwargs = CASES.get(env_id, (lambda: env_id, "MlpPolicy", {}))
+    model = make_variant(
+        algo, make_env(), seed=seed, kwargs=kwargs, inq_kwargs=inq_kwargs, policy=policy
+    )
     cpu, wall = time.process_time(), time.perf_counter()
     model.learn(steps)
     return time.process_time() - cpu, time.perf_counter() - wall
@@ -72,7 +108,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10_000)
     parser.add_argument("--reps", type=int, default=3)
-    parser.add_argument("--envs", nargs="+", default=["CartPole-v1", "Pendulum-v1"])
+    parser.add_argument(
+        "--envs",
+        nargs="+",
+        default=["CartPole-v1", "Pendulum-v1"],
+        help=f"gymnasium ids or cases: {', '.join(CASES)}",
+    )
     parser.add_argument("--pairs", nargs="+", default=list(PAIRS), choices=PAIRS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
