@@ -157,7 +157,7 @@ def default_entropy_start(action_space: spaces.Space, log_std: th.Tensor | None 
             "log_std [d] is required for Box action spaces (gSDE's std depends on the state: use "
             "the policy's initial_entropy_bound(obs))"
         )
-    return float(gaussian_entropy_log_std(log_std.detach()))
+    return float(gaussian_entropy_log_std(log_std.detach().double()))
 
 
 def _resolve_softmax_method(action_space: spaces.Space, softmax_method: str | None) -> str | None:

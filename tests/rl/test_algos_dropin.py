@@ -32,7 +32,7 @@ from projection_layers import (
 from rl.algos import PPOInq, TRPOInq
 from rl.callbacks import rollout_observations
 from rl.distributions import max_entropy
-from rl.policies import ProjectedPolicyMixin
+from rl.policies import ProjectedActorCriticPolicy, ProjectedPolicyMixin
 
 torch.set_num_threads(1)
 
@@ -189,6 +189,7 @@ def test_every_combination_trains_keeps_the_bound_and_saves(algo_cls, obs_name, 
     assert [h["min_entropy"] for h in hist] == pytest.approx(checker.bounds, abs=1e-12)
     assert all(h["entropy_min"] >= h["min_entropy"] - 1e-4 for h in hist)
     assert all(h["kl_old_new"] is not None for h in hist)
+    assert all(torch.isfinite(p).all() for p in model.policy.parameters())
 
     model.save(tmp_path / "model.zip")
     loaded = type(model).load(tmp_path / "model.zip", env=env, device="cpu")
@@ -237,6 +238,11 @@ ISSUE_EXAMPLES = {
     "MultiInputPolicy, GoalEnv": ("MultiInputPolicy", lambda: BitFlippingEnv(n_bits=4), {}),
     "class, CombinedExtractor": (
         None,
+        lambda: BitFlippingEnv(n_bits=4),
+        {"policy_kwargs": {"features_extractor_class": CombinedExtractor}},
+    ),
+    "ProjectedActorCriticPolicy, CombinedExtractor": (
+        ProjectedActorCriticPolicy,
         lambda: BitFlippingEnv(n_bits=4),
         {"policy_kwargs": {"features_extractor_class": CombinedExtractor}},
     ),
