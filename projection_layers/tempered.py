@@ -51,7 +51,9 @@ from ._numerics import bracketed_newton, log_floor, on_rows
 from ._validation import as_bound, check_min_entropy, is_plain_eager
 
 _ACCEPT_ULPS = 8.0
-"""A root is converged where $|\\log\\mathrm{KL} - \\log(\\log N - \beta)| \\le$ 8 ulp."""
+r"""A root is converged where the residual of $\log(\mathrm{KL}/\mathcal H) = \log((\log N -
+\beta)/\beta)$ is within 8 ulp of the size of its terms, $|\log(\log N - \beta)| + |\log\beta|$
+(at least 1): the rounding of F, not 8 ulp of 1."""
 
 TEMPERED_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 12, torch.float32: 10}
 """Newton steps of the temperature root at most, by dtype (other dtypes: the float32 count); in
@@ -142,19 +144,25 @@ def _temperature_root(
         guess = guess.clamp(max=0.0)
         # a feasible guess tightens the bracket's left end; the first step starts from it
         lo = torch.where((fn(guess)[0] <= 0) & (guess > lo), guess, lo)
+        # F's terms are logs of the size of log(KL) and log(H) at the root: their rounding, not
+        # 8 ulp of 1, is what F can resolve (a bound of 1e-48 has log H = -110, F is noisy at 1e-14)
+        tol = accept * (log_target.abs() + beta.clamp_min(tiny).log().abs()).clamp_min(1.0)
         v, lo, converged = bracketed_newton(
-            fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=accept
+            fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol
         )
-        # the last iterate where it converged (to 8 ulp of the target, on either side), else the
+        # the last iterate where it converged (to the rounding of F, on either side), else the
         # bracket's feasible end: the bound holds even where the steps did not converge
         if is_plain_eager(v) and bool(converged.all()):
             return v
         val, slope = fn(v)
         # a root approached from the right stops a rounding error past it: one Newton step
-        # aimed at twice that error to the left lands on the feasible side
-        nudged = v - 2.0 * val.abs() / slope
+        # aimed at twice that error to the left lands on the feasible side; at least one ulp, or
+        # a step below v's resolution leaves v where it was (float32, logits of 1e4: F = 1 ulp
+        # past the root, the step half an ulp of v) and the solve fell back to the bracket's end
+        step = v - 2.0 * val.abs() / slope
+        nudged = torch.minimum(step, torch.nextafter(v, torch.full_like(v, -math.inf)))
         ok = torch.nan_to_num(fn(nudged)[0], nan=1.0) <= 0
-        return torch.where(converged | (val <= accept), v, torch.where(ok, nudged, lo))
+        return torch.where(converged | (val <= tol), v, torch.where(ok, nudged, lo))
 
     return on_rows(active, torch.zeros_like(gap), solve, z, beta, gap, log_target)
 

@@ -211,3 +211,14 @@ def test_bernoulli_projected_logits_shortcut_and_temperature():
         PF.bernoulli_projected_logits(x, 3 * math.log(2) + 0.01)
     with pytest.raises(TypeError, match="float"):
         PF.bernoulli_projected_logits(x, torch.tensor(0.5))
+
+
+def test_float32_root_one_rounding_step_past_the_bound_is_nudged_onto_it():
+    """Found by hypothesis: the Newton steps stop one float32 rounding error on the infeasible
+    side, and a nudge below the resolution of log s used to leave it there, so the solve fell
+    back to its bracket's end (entropy 0.30 for a bound of 0.0217)."""
+    z = torch.tensor([[-12956.2715, 15236.3164]])
+    beta = math.log(2) / 32
+    entropy = _entropy(PF.softmax_entropy_projection(z, beta, method="tempered"))
+    assert entropy.item() >= beta - _tol(torch.float32, beta)
+    assert abs(entropy.item() - beta) <= _tol(torch.float32, beta)
