@@ -180,7 +180,7 @@ class BernoulliEntropyProjection(_BoundMixin):
     ``forward(logits [..., n]) -> logits [..., n]``: the tempered logits $s x$ with one
     $s \in (0, 1]$ per state, the KL projection onto the bound (on the bound where it is active,
     ``logits`` unchanged where it holds). See
-    [`tempered_bernoulli_projection()`][projection_layers.functional.tempered_bernoulli_projection].
+    [`tempered_bernoulli_projection()`][projection_layers.tempered.tempered_bernoulli_projection].
 
     Args:
         min_entropy: $\beta \le n\log 2$.
