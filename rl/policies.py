@@ -71,10 +71,14 @@ __all__ = [
     "projected_policy_class",
 ]
 
-DEFAULT_SOFTMAX_METHOD = "mixture"
-"""The soft-max projection of ``Discrete`` policies when ``softmax_method`` is not given: the
-paper's mixture with the uniform distribution (Sec. 6). ``"tempered"`` is the alternative (see
-[`tempered`][projection_layers.tempered]); ``MultiDiscrete`` and ``MultiBinary`` always use it."""
+DEFAULT_SOFTMAX_METHOD = "tempered"
+r"""The soft-max projection of ``Discrete`` policies when ``softmax_method`` is not given (and
+``exact`` is not set): the tempered soft-max $\operatorname{softmax}(s z)$, the KL projection onto
+the bound (see [`tempered`][projection_layers.tempered]). On BitFlip the paper's mixture with the
+uniform distribution (Sec. 6, ``softmax_method="mixture"``) lets the soft-max behind it saturate
+while the bound holds, and PPO-Inq collapses when the bound is released; the tempered projection
+is invariant to the logits' scale and does not (see the Fig. 2 results). It costs more per call
+(a root solve instead of a closed form). ``MultiDiscrete`` and ``MultiBinary`` always use it."""
 
 _PRODUCT_SPACES = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
 
@@ -160,13 +164,17 @@ def default_entropy_start(action_space: spaces.Space, log_std: th.Tensor | None 
     return float(gaussian_entropy_log_std(log_std.detach().double()))
 
 
-def _resolve_softmax_method(action_space: spaces.Space, softmax_method: str | None) -> str | None:
+def _resolve_softmax_method(
+    action_space: spaces.Space, softmax_method: str | None, exact: bool = False
+) -> str | None:
     if softmax_method is not None and softmax_method not in METHODS:
         raise ValueError(
             f"softmax_method must be one of {list(METHODS)} or None, got {softmax_method!r}"
         )
     if isinstance(action_space, spaces.Discrete):
-        return DEFAULT_SOFTMAX_METHOD if softmax_method is None else softmax_method
+        if softmax_method is None:  # exact=True is a variant of the mixture
+            return "mixture" if exact else DEFAULT_SOFTMAX_METHOD
+        return softmax_method
     if isinstance(action_space, spaces.MultiDiscrete | spaces.MultiBinary):
         return "tempered" if softmax_method is None else softmax_method
     return softmax_method  # Box: not used
@@ -205,9 +213,9 @@ class ProjectedPolicyMixin:
             with the uniform distribution, Sec. 6) or ``"tempered"``
             ($\operatorname{softmax}(s z)$, the KL projection onto the bound, which cannot
             saturate behind a mixture; see [`tempered`][projection_layers.tempered]); ``None``:
-            `DEFAULT_SOFTMAX_METHOD`. ``MultiDiscrete``/``MultiBinary``: ``None`` or
-            ``"tempered"``, the only one defined for products (``"mixture"`` raises). ``Box``:
-            not used.
+            `DEFAULT_SOFTMAX_METHOD` (tempered), or the mixture with ``exact=True``.
+            ``MultiDiscrete``/``MultiBinary``: ``None`` or ``"tempered"``, the only one defined
+            for products (``"mixture"`` raises). ``Box``: not used.
         exact: ``Discrete`` with the mixture only: mix so that the entropy lands exactly on the
             bound where it is active (``SoftmaxEntropyProjection(exact=True)``) instead of the
             closed form of Sec. 6, which lands inside; ``True`` raises for ``MultiDiscrete`` and
@@ -240,7 +248,7 @@ class ProjectedPolicyMixin:
         **kwargs: Any,
     ) -> None:
         _check_action_space(action_space)
-        method = _resolve_softmax_method(action_space, softmax_method)
+        method = _resolve_softmax_method(action_space, softmax_method, exact)
         super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)  # type: ignore[call-arg]
         if min_entropy is None:
             min_entropy = default_entropy_end(action_space, getattr(self, "log_std_init", 0.0))

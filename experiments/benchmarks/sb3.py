@@ -16,13 +16,15 @@ GoalEnv-style dict observation (``MultiInputPolicy``) and images (``CnnPolicy``)
 By default the Inq variants use their default schedule (the bound falls from about the initial
 policy's entropy, so early updates hit it); ``--inactive`` sets a bound below every entropy
 (``entropy_start = entropy_end = -50``, the policy then only checks it), which isolates the fixed
-cost of the wrapper from the cost of the projection layer itself.
+cost of the wrapper from the cost of the projection layer itself. ``--softmax-method`` picks the
+soft-max projection of the ``Discrete`` cases (``policy_kwargs={"softmax_method": ...}``; the
+policy's default otherwise).
 
 Usage:
 
 ```
 python -m experiments.benchmarks.sb3 [--steps 10000] [--reps 3] [--envs CartPole-v1 Pendulum-v1]
-                                [--inactive]
+                                [--inactive] [--softmax-method tempered]
 python -m experiments.benchmarks.sb3 --envs Pendulum-v1-gSDE MultiDiscrete MultiBinary \
                                 BitFlipping-dict FakeImage-cnn
 ```
@@ -42,6 +44,7 @@ from typing import Any
 import torch
 
 from experiments.studies.sb3_variants import make_variant
+from projection_layers.functional import METHODS
 
 PAIRS = ("PPO", "TRPO")
 
@@ -119,6 +122,12 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     parser.add_argument(
         "--inactive", action="store_true", help="Inq with a bound below every entropy (-50 nats)"
     )
+    parser.add_argument(
+        "--softmax-method",
+        choices=METHODS,
+        default=None,
+        help="soft-max projection of Discrete actions (default: the policy's)",
+    )
     args = parser.parse_args(argv)
     if args.steps < 1 or args.reps < 1:
         parser.error("--steps and --reps must be >= 1")
@@ -129,9 +138,14 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         f"cpus={os.cpu_count()} load1={os.getloadavg()[0]:.2f} | python {platform.python_version()}"
         f" torch {torch.__version__} | torch threads 1 | DummyVecEnv(1) | {args.steps} steps | "
         f"{args.reps} reps, order alternated | Inq bound: "
-        f"{'inactive (-50)' if args.inactive else 'default schedule'}"
+        f"{'inactive (-50)' if args.inactive else 'default schedule'} | soft-max: "
+        f"{args.softmax_method or 'default'}"
     )
-    inq_kwargs = {"entropy_start": -50.0, "entropy_end": -50.0} if args.inactive else {}
+    inq_kwargs: dict[str, Any] = (
+        {"entropy_start": -50.0, "entropy_end": -50.0} if args.inactive else {}
+    )
+    if args.softmax_method is not None:
+        inq_kwargs["policy_kwargs"] = {"softmax_method": args.softmax_method}
     rows = []
     for env_id in args.envs:
         for pair in args.pairs:

@@ -96,11 +96,13 @@ def _log_probs_and_grads(policy, obs, actions, create_graph=False):
     return lp, grads, params
 
 
-@pytest.mark.parametrize("space", [DISCRETE, BOX])
+@pytest.mark.parametrize(
+    ("space", "method"), [(DISCRETE, None), (DISCRETE, "mixture"), (BOX, None)]
+)
 @pytest.mark.parametrize("beta_kind", ["inactive", "active"])
-def test_distribution_equals_the_layer(space, beta_kind):
+def test_distribution_equals_the_layer(space, method, beta_kind):
     """The policy's distribution (with its identity shortcut) equals the layer applied by hand."""
-    policy = make(space)
+    policy = make(space, softmax_method=method)
     if space is DISCRETE:
         sharpen(policy)
         beta = 0.01 if beta_kind == "inactive" else 1.2
@@ -115,7 +117,7 @@ def test_distribution_equals_the_layer(space, beta_kind):
     if space is DISCRETE:
         stats = policy.entropy_stats(obs)
         assert bool(stats["active"].any()) == (beta_kind == "active")
-        ref = SoftmaxEntropyProjection(beta)(out)
+        ref = SoftmaxEntropyProjection(beta, method=policy.softmax_method)(out)
         torch.testing.assert_close(dist.distribution.logits, ref, atol=1e-6, rtol=1e-6)
         actions = torch.randint(0, 4, (64,))
         ref_lp = torch.distributions.Categorical(logits=ref).log_prob(actions)
@@ -244,8 +246,9 @@ def test_predict_on_real_env():
 
 @pytest.mark.parametrize("beta", [0.2, 0.8, 1.3])
 def test_exact_option_lands_on_the_bound_where_active(beta):
-    closed = make(DISCRETE, beta)
-    exact = make(DISCRETE, beta, exact=True)
+    closed = make(DISCRETE, beta, softmax_method="mixture")
+    exact = make(DISCRETE, beta, exact=True)  # exact alone means the mixture on the bound
+    assert exact.softmax_method == "mixture"
     for policy in (closed, exact):
         sharpen(policy)
     obs = obs_batch()
@@ -331,12 +334,14 @@ def test_products_bound_on_the_whole_action_distribution(space, sizes):
 
 
 def test_softmax_method_default_is_one_constant(monkeypatch):
+    # the tempered projection: the mixture collapses PPO-Inq on BitFlip (Fig. 2)
+    assert DEFAULT_SOFTMAX_METHOD == "tempered"
     assert make(DISCRETE).action_projection.method == DEFAULT_SOFTMAX_METHOD
-    monkeypatch.setattr(rl.policies, "DEFAULT_SOFTMAX_METHOD", "tempered")
+    monkeypatch.setattr(rl.policies, "DEFAULT_SOFTMAX_METHOD", "mixture")
     policy = make(DISCRETE, 0.5)
-    assert policy.action_projection.method == "tempered"
+    assert policy.action_projection.method == "mixture"
     # the resolved method is saved, so a saved policy loads with the method it was trained with
-    assert policy._get_constructor_parameters()["softmax_method"] == "tempered"
+    assert policy._get_constructor_parameters()["softmax_method"] == "mixture"
     assert make(DISCRETE, softmax_method="mixture").action_projection.method == "mixture"
     for space in (MULTI_DISCRETE, MULTI_BINARY):  # products: the tempered projection only
         assert make(space, softmax_method="tempered").softmax_method == "tempered"
