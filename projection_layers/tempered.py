@@ -52,8 +52,10 @@ from ._validation import as_bound, check_min_entropy, is_plain_eager
 
 _ACCEPT_ULPS = 8.0
 r"""A root is converged where the residual of $\log(\mathrm{KL}/\mathcal H) = \log((\log N -
-\beta)/\beta)$ is within 8 ulp of the size of its terms, $|\log(\log N - \beta)| + |\log\beta|$
-(at least 1): the rounding of F, not 8 ulp of 1."""
+\beta)/\beta)$ is within 8 ulp of the size of its terms, $|\log(\log N - \beta)| + |\log\beta|$,
+plus $\log N/(\log N - \beta)$ (at least 1): the rounding of F, not 8 ulp of 1. The last term is
+the cancellation in $\mathrm{KL} = \log N - \mathcal H$ near the largest entropy; in entropy
+units it is 8 ulp of $\log N$."""
 
 TEMPERED_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 12, torch.float32: 10}
 """Newton steps of the temperature root at most, by dtype (other dtypes: the float32 count); in
@@ -120,7 +122,7 @@ def _temperature_root(
     steps = TEMPERED_NEWTON_STEPS.get(dtype, TEMPERED_NEWTON_STEPS[torch.float32])
     accept = _ACCEPT_ULPS * torch.finfo(dtype).eps  # |log KL - log target| of a converged root
 
-    def solve(z: Tensor, beta: Tensor, gap: Tensor, log_target: Tensor) -> Tensor:
+    def solve(z: Tensor, beta: Tensor, gap: Tensor, log_target: Tensor, live: Tensor) -> Tensor:
         parts = _groups(z, sizes)
         # log(KL / H) = log((log N - beta) / beta): close to linear in log s where s is small
         # (KL ~ s^2 Var / 2) and where H is small (-log H ~ s times a logit gap); each side is
@@ -146,7 +148,11 @@ def _temperature_root(
         lo = torch.where((fn(guess)[0] <= 0) & (guess > lo), guess, lo)
         # F's terms are logs of the size of log(KL) and log(H) at the root: their rounding, not
         # 8 ulp of 1, is what F can resolve (a bound of 1e-48 has log H = -110, F is noisy at 1e-14)
-        tol = accept * (log_target.abs() + beta.clamp_min(tiny).log().abs()).clamp_min(1.0)
+        terms = log_target.abs() + beta.clamp_min(tiny).log().abs() + log_n * (-log_target).exp()
+        tol = accept * terms.clamp_min(1.0)
+        # rows where the bound holds have no root below s = 1; below COMPACT_MIN_ROWS they are
+        # solved along (and discarded), and must not hold back the early stop of the others
+        tol = torch.where(live, tol, torch.full_like(tol, math.inf))
         v, lo, converged = bracketed_newton(
             fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol
         )
@@ -164,7 +170,7 @@ def _temperature_root(
         ok = torch.nan_to_num(fn(nudged)[0], nan=1.0) <= 0
         return torch.where(converged | (val <= tol), v, torch.where(ok, nudged, lo))
 
-    return on_rows(active, torch.zeros_like(gap), solve, z, beta, gap, log_target)
+    return on_rows(active, torch.zeros_like(gap), solve, z, beta, gap, log_target, active)
 
 
 class _Temperature(torch.autograd.Function):
