@@ -1,1 +1,2 @@
-"""Tools around trained models: rendering a policy (``visualize``) and rl-zoo3 glue (``zoo``)."""
+"""Tools around the experiments: rendering a policy (``visualize``), rl-zoo3 glue (``zoo``) and
+the CMA-ES baseline of the direct-search studies (``cma_es``)."""

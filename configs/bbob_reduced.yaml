@@ -1,0 +1,7 @@
+# Minutes-long variant of configs/bbob.yaml: all 24 functions, instances 1-2, 200 d evaluations.
+#   python -m experiments configs/bbob_reduced.yaml
+experiment: bbob
+dims: [2, 5, 10, 20]
+instances: [1, 2]
+budget: 200
+cocopp: false

@@ -1,0 +1,322 @@
+r"""Linear policies on MuJoCo (the setting of Mania et al., 2018): ProjectionPS, MORE, CMA-ES.
+
+The policy is $a = M\,\mathrm{diag}(\sigma_s)^{-1}(s - \mu_s)$ with $\theta = \mathrm{vec}(M)$
+(no bias, as in Mania et al.'s ARS), $\mu_s, \sigma_s$ the running mean and standard deviation of
+every state visited so far (their observation normalization, "V2"; frozen during an iteration,
+updated after it), and $f(\theta)$ the undiscounted return of one episode (at most
+``horizon`` steps, the environments' own rewards). Each iteration samples
+$K = \lfloor 4 + 3\ln d\rfloor$ parameter vectors from the search distribution
+$\mathcal N(0, \sigma_0^2I)$ at the start, runs one episode of each, the K episodes batched
+over a gymnasium ``SyncVectorEnv`` (one policy per sub-environment, actions from one batched
+matrix product; a sub-environment's return stops counting at its first termination or
+truncation) and updates the distribution. Every ``eval_every`` iterations the mean policy is
+evaluated on ``eval_episodes`` further episodes (not counted as training episodes).
+
+One run is one (environment, algorithm, seed). The report draws ``linear_policies.png`` (the
+evaluation return against training episodes, mean and min-max over seeds, one panel per
+environment) and writes ``linear_policies.md`` (final return, mean and 95% t-interval over seeds,
+per environment and algorithm, beside Mania et al.'s figures) and ``linear_policies_summary.json``.
+
+    python -m experiments configs/linear_policies.yaml
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from experiments.runner import Run
+from experiments.studies.plotting import plot_mean_std, write_table
+from experiments.tools.cma_es import CMAES
+from rl.search import MORE, ProjectionPS
+
+__all__ = ["ALGOS", "MANIA", "Config", "report", "run", "runs"]
+
+ALGOS: tuple[str, ...] = ("ProjectionPS", "MORE", "CMA-ES")
+MANIA: dict[str, str] = {
+    "Swimmer-v5": "ARS: average return > 325 (their Table 1 threshold, reached by V1/V2)",
+    "Hopper-v5": "ARS V2-t: 3120 threshold (Table 1), up to ~3900 (Table 3)",
+    "HalfCheetah-v5": "ARS V2-t: 3430 threshold (Table 1), up to ~6700 (Table 3)",
+}
+"""Mania et al. (2018)'s figures for the MuJoCo v1 tasks (they used gym's -v1 versions)."""
+
+
+@dataclass
+class Config:
+    """Settings of the linear-policy study.
+
+    Attributes:
+        envs: gymnasium MuJoCo environment ids.
+        algos: a subset of ``ALGOS``.
+        seeds: one run per seed, environment and algorithm.
+        iterations: search updates per run (K training episodes each).
+        horizon: most steps per episode.
+        eps: the KL bound of ProjectionPS and MORE.
+        beta: their entropy bound, in [0, eps).
+        more_ridge: MORE's ridge penalty.
+        sigma0: initial standard deviation of every policy parameter, > 0.
+        eval_every: iterations between evaluations of the mean policy, >= 1.
+        eval_episodes: episodes per evaluation, >= 1.
+    """
+
+    envs: list[str] = field(default_factory=lambda: ["Swimmer-v5", "Hopper-v5"])
+    algos: list[str] = field(default_factory=lambda: list(ALGOS))
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    iterations: int = 100
+    horizon: int = 1000
+    eps: float = 0.1
+    beta: float = 0.05
+    more_ridge: float = 0.1
+    sigma0: float = 0.2
+    eval_every: int = 10
+    eval_episodes: int = 2
+
+    def __post_init__(self) -> None:
+        bad = [a for a in self.algos if a not in ALGOS]
+        if not self.algos or bad:
+            raise ValueError(f"algos must be a non-empty subset of {list(ALGOS)}, got {self.algos}")
+        if not self.envs:
+            raise ValueError("envs must not be empty")
+        if not self.seeds:
+            raise ValueError("seeds must not be empty")
+        for name in ("iterations", "horizon", "eval_every", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.beta < self.eps:
+            raise ValueError(f"beta must be in [0, eps) with eps > 0, got {self.beta}, {self.eps}")
+        if not self.sigma0 > 0:
+            raise ValueError(f"sigma0 must be > 0, got {self.sigma0}")
+
+
+def runs(cfg: Config) -> list[Run]:
+    """One run per (environment, algorithm, seed)."""
+    return [Run.make(s, env=e, algo=a) for e in cfg.envs for a in cfg.algos for s in cfg.seeds]
+
+
+class RunningStats:
+    """Running mean and variance of states (Welford, batched), as ARS's state filter."""
+
+    def __init__(self, n: int) -> None:
+        self.count = 0
+        self.mean = np.zeros(n)
+        self.m2 = np.zeros(n)
+
+    def update(self, states: np.ndarray) -> None:
+        """Adds ``states [m, n]``."""
+        if len(states) == 0:
+            return
+        m = len(states)
+        mean = states.mean(0)
+        m2 = ((states - mean) ** 2).sum(0)
+        delta = mean - self.mean
+        total = self.count + m
+        self.mean = self.mean + delta * m / total
+        self.m2 = self.m2 + m2 + delta**2 * self.count * m / total
+        self.count = total
+
+    @property
+    def std(self) -> np.ndarray:
+        """The standard deviation, 1 where it is (nearly) zero or before two states."""
+        if self.count < 2:
+            return np.ones_like(self.mean)
+        std = np.sqrt(self.m2 / self.count)
+        return np.where(std > 1e-8, std, 1.0)
+
+
+def rollouts(
+    venv: Any, thetas: np.ndarray, stats: RunningStats, horizon: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """One episode per policy ``thetas [k, act * obs]``, batched over ``venv`` (k envs).
+
+    Returns:
+        ``(returns [k], visited states [m, obs])``.
+    """
+    k = thetas.shape[0]
+    obs_dim = venv.single_observation_space.shape[0]
+    act_dim = venv.single_action_space.shape[0]
+    mats = thetas.reshape(k, act_dim, obs_dim)
+    obs, _ = venv.reset(seed=seed)
+    alive = np.ones(k, dtype=bool)
+    total = np.zeros(k)
+    visited = []
+    mean, std = stats.mean.copy(), stats.std.copy()
+    low, high = venv.single_action_space.low, venv.single_action_space.high
+    for _ in range(horizon):
+        visited.append(obs[alive])
+        act = np.einsum("kao,ko->ka", mats, (obs - mean) / std)
+        obs, rew, term, trunc, _ = venv.step(np.clip(act, low, high))
+        total += np.where(alive, rew, 0.0)
+        alive &= ~(term | trunc)
+        if not alive.any():
+            break
+    return total, np.concatenate(visited)
+
+
+def _make_venv(env_id: str, k: int) -> Any:
+    import gymnasium as gym
+
+    return gym.vector.SyncVectorEnv(
+        [lambda: gym.make(env_id) for _ in range(k)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+
+
+def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
+    """One algorithm on one environment with one seed.
+
+    Returns:
+        ``env``, ``algo``, ``d``, ``K``, ``episodes`` (training episodes at each evaluation),
+        ``eval_return`` (mean return of the mean policy there), ``train_return`` (mean return
+        of each iteration's K episodes), ``final_return`` (the last evaluation),
+        ``seconds``.
+    """
+    env_id, algo = str(run.params["env"]), str(run.params["algo"])
+    probe = _make_venv(env_id, 1)
+    obs_dim = probe.single_observation_space.shape[0]
+    act_dim = probe.single_action_space.shape[0]
+    probe.close()
+    d = obs_dim * act_dim
+    k = int(4 + 3 * math.log(d))
+    venv = _make_venv(env_id, k)
+    eval_venv = _make_venv(env_id, cfg.eval_episodes)
+    stats = RunningStats(obs_dim)
+    mean0 = torch.zeros(d, dtype=torch.float64)
+    cov0 = cfg.sigma0**2 * torch.eye(d, dtype=torch.float64)
+    if algo == "CMA-ES":
+        searcher: Any = CMAES(mean0.numpy(), cfg.sigma0, k, run.seed)
+    elif algo == "MORE":
+        searcher = MORE(
+            mean0, cov0, eps=cfg.eps, beta=cfg.beta, ridge=cfg.more_ridge, seed=run.seed
+        )
+    else:
+        searcher = ProjectionPS(mean0, cov0, eps=cfg.eps, beta=cfg.beta, seed=run.seed)
+    episodes, evals, train = [], [], []
+    start = time.perf_counter()
+
+    def evaluate(it: int) -> None:
+        theta = np.repeat(searcher.mean.numpy()[None], cfg.eval_episodes, 0)
+        ret, _ = rollouts(eval_venv, theta, stats, cfg.horizon, 10_000 + run.seed * 1000 + it)
+        episodes.append(it * k)
+        evals.append(float(ret.mean()))
+        if writer is not None:
+            writer.add_scalar("eval/return", evals[-1], it * k)
+
+    evaluate(0)
+    for it in range(1, cfg.iterations + 1):
+        if isinstance(searcher, CMAES):
+            thetas = searcher.ask()
+        else:
+            thetas = searcher.ask(k).numpy()
+        ret, visited = rollouts(venv, thetas, stats, cfg.horizon, run.seed * 100_000 + it)
+        if isinstance(searcher, CMAES):
+            searcher.tell(thetas, ret)
+        else:
+            searcher.tell(torch.as_tensor(thetas), torch.as_tensor(ret))
+        stats.update(visited)
+        train.append(float(ret.mean()))
+        if writer is not None:
+            writer.add_scalar("train/return", train[-1], it * k)
+        if it % cfg.eval_every == 0 or it == cfg.iterations:
+            evaluate(it)
+    venv.close()
+    eval_venv.close()
+    return {
+        "env": env_id,
+        "algo": algo,
+        "d": d,
+        "K": k,
+        "episodes": episodes,
+        "eval_return": evals,
+        "train_return": train,
+        "final_return": evals[-1],
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def _t_interval(x: np.ndarray) -> tuple[float, float]:
+    """95% t-interval half-width of the mean (NaN for one value)."""
+    from scipy import stats
+
+    if len(x) < 2:
+        return float(x.mean()), float("nan")
+    return float(x.mean()), float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / len(x) ** 0.5)
+
+
+def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
+    """Writes ``linear_policies.png``, ``linear_policies.md`` and the summary JSON.
+
+    Args:
+        cfg: the config.
+        results: run id -> result of `run()`.
+        outdir: where to write.
+    """
+    from matplotlib.figure import Figure
+
+    if not results:
+        return
+    envs = [e for e in cfg.envs if any(r["env"] == e for r in results.values())]
+    fig = Figure(figsize=(4.2 * len(envs), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(envs), squeeze=False)[0]
+    rows, summary = [], {}
+    for j, env in enumerate(envs):
+        for i, algo in enumerate(cfg.algos):
+            rs = [r for r in results.values() if r["env"] == env and r["algo"] == algo]
+            if not rs:
+                continue
+            n = min(len(r["eval_return"]) for r in rs)
+            curves = np.array([r["eval_return"][:n] for r in rs])
+            x = np.asarray(rs[0]["episodes"][:n])
+            plot_mean_std(axes[j], x, curves, label=f"{algo} ({len(rs)} seeds)", color=f"C{i}")
+            final = np.array([r["final_return"] for r in rs])
+            mean, half = _t_interval(final)
+            rows.append(
+                [
+                    env,
+                    algo,
+                    rs[0]["d"],
+                    rs[0]["K"],
+                    len(rs),
+                    int(x[-1]),
+                    f"{mean:.1f} ± {half:.1f}",
+                    f"{final.min():.1f} / {final.max():.1f}",
+                    MANIA.get(env, "-"),
+                ]
+            )
+            summary[f"{env},{algo}"] = {"final": final.tolist(), "mean": mean, "ci95": half}
+        axes[j].set_title(env)
+        axes[j].set_xlabel("training episodes")
+        axes[j].grid(True, alpha=0.3)
+        axes[j].legend(fontsize="small")
+    axes[0].set_ylabel("return of the mean policy")
+    outdir.mkdir(parents=True, exist_ok=True)
+    fig.savefig(outdir / "linear_policies.png", dpi=110)
+    text = write_table(
+        outdir / "linear_policies.md",
+        [
+            "env",
+            "algorithm",
+            "d",
+            "K",
+            "seeds",
+            "episodes",
+            "final return (95% CI)",
+            "min / max",
+            "Mania et al. (2018)",
+        ],
+        rows,
+        title=(
+            f"Linear policies: return of the mean policy after {cfg.iterations} iterations "
+            f"(eps = {cfg.eps}, sigma0 = {cfg.sigma0}, horizon {cfg.horizon})"
+        ),
+    )
+    (outdir / "linear_policies_summary.json").write_text(
+        json.dumps(summary, indent=2), encoding="utf-8"
+    )
+    print(text)
