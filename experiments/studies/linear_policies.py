@@ -13,9 +13,10 @@ truncation) and updates the distribution. Every ``eval_every`` iterations the me
 evaluated on ``eval_episodes`` further episodes (not counted as training episodes).
 
 One run is one (environment, algorithm, seed). The report draws ``linear_policies.png`` (the
-evaluation return against training episodes, mean and min-max over seeds, one panel per
-environment) and writes ``linear_policies.md`` (final return, mean and 95% t-interval over seeds,
-per environment and algorithm, beside Mania et al.'s figures) and ``linear_policies_summary.json``.
+evaluation return against training episodes, mean and one standard deviation over seeds, one
+panel per environment) and writes ``linear_policies.md`` (final return, mean and 95% t-interval
+over seeds, per environment and algorithm, beside Mania et al.'s figures) and
+``linear_policies_summary.json``.
 
     python -m experiments configs/linear_policies.yaml
 """
