@@ -159,16 +159,18 @@ def comparison_figure(comparisons: Sequence[Comparison], path: Path, title: str 
     """Draws each pair's probability of improvement with its interval against 0.5."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.0, 0.45 * max(len(comparisons), 1) + 1.2), layout="constrained")
+    fig = Figure(figsize=(6.5, 0.45 * max(len(comparisons), 1) + 1.4), layout="constrained")
     ax = fig.subplots()
     for i, c in enumerate(comparisons):
         color = "C2" if c.low > 0.5 else "C3" if c.high < 0.5 else "C7"
         ax.plot([c.low, c.high], [i, i], color=color, lw=5, solid_capstyle="butt", alpha=0.7)
-        ax.plot([c.probability], [i], "k|", ms=12)
+        # a point interval (every run of X below every run of Y) stays visible at the axis' edge
+        ax.plot([c.probability], [i], "o", color=color, ms=6, clip_on=False)
+        ax.plot([c.probability], [i], "k|", ms=12, clip_on=False)
     ax.axvline(0.5, color="k", ls="--", lw=0.8)
     ax.set_yticks(range(len(comparisons)), [f"P({c.x} > {c.y})" for c in comparisons])
     ax.set_xlim(0.0, 1.0)
-    ax.set_xlabel("probability of improvement (95% stratified-bootstrap CI)")
+    ax.set_xlabel("probability of improvement\n(95% stratified-bootstrap CI)")
     ax.invert_yaxis()
     if title:
         ax.set_title(title, fontsize="small")
