@@ -25,3 +25,22 @@ def test_every_case_builds_its_variants() -> None:
         for algo in ("PPO-Inq", "TRPO"):
             model = bench_sb3.make_variant(algo, make_env(), seed=0, kwargs=kwargs, policy=policy)
             assert model.num_timesteps == 0, name
+
+
+def test_softmax_method_reaches_the_inq_policy(monkeypatch, capsys) -> None:
+    seen = []
+    real = bench_sb3.make_variant
+
+    def spy(algo, env, **kw):
+        model = real(algo, env, **kw)
+        if algo.endswith("-Inq"):
+            seen.append(model.policy.softmax_method)
+        return model
+
+    monkeypatch.setattr(bench_sb3, "make_variant", spy)
+    args = ["--steps", "16", "--reps", "1", "--envs", "CartPole-v1", "--pairs", "PPO"]
+    bench_sb3.main([*args, "--softmax-method", "mixture"])
+    assert seen == ["mixture"]
+    assert "soft-max: mixture" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        bench_sb3.main(["--softmax-method", "nope"])
