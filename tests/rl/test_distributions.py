@@ -14,7 +14,6 @@ from stable_baselines3.common.distributions import (
     MultiCategoricalDistribution,
     SquashedDiagGaussianDistribution,
     StateDependentNoiseDistribution,
-    kl_divergence,
 )
 
 from projection_layers import (
@@ -29,6 +28,7 @@ from rl.distributions import (
     max_entropy,
     projected_distribution,
 )
+from tests.rl.fisher import assert_fisher_vector_product_finite
 
 torch.set_num_threads(1)
 
@@ -165,15 +165,7 @@ def test_fresh_torch_distributions_and_trpo_double_backward(kind):
             p.add_(0.05 * torch.randn_like(p))
     new = _build(twin, params, latent, scale)
     assert new.distribution is not old.distribution
-    kl = kl_divergence(new, old).mean()
-    assert kl.item() > 0
-    grads = torch.autograd.grad(kl, tensors, create_graph=True, allow_unused=True)
-    used = [(g, p) for g, p in zip(grads, tensors, strict=True) if g is not None]
-    flat = torch.cat([g.reshape(-1) for g, _ in used])
-    v = torch.randn_like(flat)
-    hvp = torch.autograd.grad((flat * v).sum(), [p for _, p in used], allow_unused=True)
-    hvp_flat = torch.cat([h.reshape(-1) for h in hvp if h is not None])
-    assert torch.isfinite(hvp_flat).all() and hvp_flat.abs().sum() > 0
+    assert_fisher_vector_product_finite(new, old, tensors)
 
 
 def test_gsde_actions_follow_the_projected_distribution():

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.distributions import kl_divergence
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 import rl.policies
@@ -28,6 +27,7 @@ from rl.policies import (
     gaussian_entropy_log_std,
     projected_policy_class,
 )
+from tests.rl.fisher import assert_fisher_vector_product_finite
 
 torch.set_num_threads(1)
 
@@ -157,15 +157,7 @@ def test_fresh_distributions_and_trpo_double_backward(space):
         for p in params:
             p.add_(0.01 * torch.randn_like(p))
     new = policy.get_distribution(obs)
-    kl = kl_divergence(new, old).mean()
-    assert kl.item() > 0
-    grads = torch.autograd.grad(kl, params, create_graph=True, allow_unused=True)
-    used = [(g, p) for g, p in zip(grads, params, strict=True) if g is not None]
-    flat = torch.cat([g.reshape(-1) for g, _ in used])
-    v = torch.randn_like(flat)
-    hvp = torch.autograd.grad((flat * v).sum(), [p for _, p in used], allow_unused=True)
-    hvp_flat = torch.cat([h.reshape(-1) for h in hvp if h is not None])
-    assert torch.isfinite(hvp_flat).all() and hvp_flat.abs().sum() > 0
+    assert_fisher_vector_product_finite(new, old, params)
 
 
 def test_min_entropy_is_a_buffer_not_a_parameter():
