@@ -13,6 +13,11 @@ reused for every run whose id, seed and params are unchanged. So put into ``Run.
 (and into the id, e.g. with `make()`) everything that tells runs apart, and use ``force``
 only for changes that leave finished runs valid (more seeds, another plot option).
 
+A run can also resume half-way: an experiment whose ``run`` takes a ``checkpoint_dir``
+keyword gets ``<out>/checkpoints/<id>/`` to save its progress in, finds there what an
+interrupted attempt left, and continues from it; the folder is removed once the run's result
+is saved (see [`execute_task`][experiments.runner.tasks.execute_task]).
+
 Resume, the lock on the output directory and the check of a changed config are one protocol,
 kept in one module (which makes it longer than most).
 """
@@ -23,6 +28,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import sys
 import time
 import types
@@ -311,8 +317,9 @@ def run_experiment(
 
     Output layout under ``out``: ``config.yaml`` (resolved config), ``runs/<id>.json`` (one
     result per finished run: id, seed, params, seconds, result), ``tb/<id>/`` (TensorBoard
-    events), ``runner.log`` (log with the tracebacks of failed runs), and whatever ``report``
-    writes (PNG figures, markdown tables).
+    events), ``checkpoints/<id>/`` (the progress of an unfinished run, for experiments whose
+    ``run`` takes ``checkpoint_dir``), ``runner.log`` (log with the tracebacks of failed runs),
+    and whatever ``report`` writes (PNG figures, markdown tables).
 
     Args:
         config: YAML path or mapping (see `load_experiment()`).
@@ -391,7 +398,13 @@ def run_experiment(
             out_dir,
         )
         tasks = [
-            RunTask(exp.module_name, cfg, r, str(out_dir / "tb" / r.id) if tensorboard else None)
+            RunTask(
+                exp.module_name,
+                cfg,
+                r,
+                str(out_dir / "tb" / r.id) if tensorboard else None,
+                str(out_dir / "checkpoints" / r.id),
+            )
             for r in todo
         ]
         by_id = {r.id: r for r in todo}
@@ -410,6 +423,7 @@ def run_experiment(
                         "result": result,
                     }
                     _atomic_write_text(runs_dir / f"{r.id}.json", json.dumps(record, indent=1))
+                    shutil.rmtree(out_dir / "checkpoints" / r.id, ignore_errors=True)
                     done[r.id] = result
                     log.debug("run %s done in %.2f s", r.id, outcome.seconds)
                 else:

@@ -15,6 +15,12 @@ lands in the same ``--out`` directory as with local workers, with or without a s
 filesystem. With ``ship_files=False`` the worker writes straight to ``tb_dir`` (made absolute),
 which then must be on a filesystem the workers share.
 
+Checkpoints of unfinished runs (``<out>/checkpoints/<id>``, for experiments whose ``run`` takes
+``checkpoint_dir``) need that shared filesystem too: with ``ship_files=False`` the workers write
+them there (made absolute), so a run cut off with its worker continues from its last checkpoint
+when the runner is started again; with ``ship_files=True`` runs get no checkpoint folder and an
+interrupted run starts again from the beginning.
+
 Code: the workers must import ``experiments`` (and the experiment module, ``rl``, ...). On a
 machine where the package is installed (``pip install -e .``, as on a one-machine cluster started
 from the project's venv) nothing is needed; for a remote cluster pass
@@ -183,8 +189,7 @@ class RayBackend:
         pending: dict[Any, RunTask] = {}
         try:
             for task in tasks:
-                if not self.ship_files and task.tb_dir is not None:
-                    task = dataclasses.replace(task, tb_dir=os.path.abspath(task.tb_dir))
+                task = self._placed(task)
                 pending[remote.remote(task, self.ship_files)] = task
             log.info("submitted %d runs to Ray (%s)", len(pending), self)
             while pending:
@@ -197,6 +202,18 @@ class RayBackend:
                 ray.cancel(ref, force=True)
             if started:
                 ray.shutdown()
+
+    def _placed(self, task: RunTask) -> RunTask:
+        """The task with the paths its worker writes to: absolute on a shared filesystem
+        (``ship_files=False``), else no checkpoint folder (it would not outlive the worker)."""
+        if self.ship_files:
+            return dataclasses.replace(task, checkpoint_dir=None)
+        absolute = {
+            key: os.path.abspath(value)
+            for key in ("tb_dir", "checkpoint_dir")
+            if (value := getattr(task, key)) is not None
+        }
+        return dataclasses.replace(task, **absolute)
 
     def _collect(self, ray: Any, ref: Any, task: RunTask) -> RunOutcome:
         try:

@@ -5,6 +5,7 @@ torch thread each). The Ray backend is [`ray`][experiments.runner.ray]."""
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 import multiprocessing
 import os
@@ -26,8 +27,10 @@ __all__ = [
     "RunOutcome",
     "RunTask",
     "execute_task",
+    "has_checkpoint",
     "make_run_id",
     "seed_everything",
+    "takes_checkpoint_dir",
 ]
 
 RUN_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._,=+-]{0,199}$")
@@ -137,12 +140,15 @@ class RunTask:
         cfg: the validated Config instance.
         run: the run to execute.
         tb_dir: TensorBoard log directory for this run, or ``None`` for no writer.
+        checkpoint_dir: where the run may save its progress (see `execute_task()`), or ``None``
+            for none.
     """
 
     module: str
     cfg: Any
     run: Run
     tb_dir: str | None
+    checkpoint_dir: str | None = None
 
 
 @dataclass(frozen=True)
@@ -169,13 +175,37 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
 
 
+def has_checkpoint(checkpoint_dir: str | os.PathLike | None) -> bool:
+    """Whether ``checkpoint_dir`` holds something an interrupted attempt left (a non-empty
+    folder)."""
+    if checkpoint_dir is None or not os.path.isdir(checkpoint_dir):
+        return False
+    with os.scandir(checkpoint_dir) as entries:
+        return any(True for _ in entries)
+
+
+def takes_checkpoint_dir(run_fn: Any) -> bool:
+    """Whether an experiment's ``run`` accepts a ``checkpoint_dir`` keyword (and so can resume a
+    run that was interrupted half-way)."""
+    try:
+        return "checkpoint_dir" in inspect.signature(run_fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def execute_task(task: RunTask) -> RunOutcome:
     """Executes one run where it is called; what every backend runs for every task.
 
-    Sets one torch thread, imports the experiment module, opens a fresh ``SummaryWriter`` at
-    ``task.tb_dir`` (removing logs of an earlier, interrupted attempt), seeds torch/numpy/random
-    from ``task.run.seed``, calls ``run(cfg, run, writer)``, closes the writer and serialises the
-    result. Exceptions are caught and returned as the outcome's traceback.
+    Sets one torch thread, imports the experiment module, opens a ``SummaryWriter`` at
+    ``task.tb_dir``, seeds torch/numpy/random from ``task.run.seed``, calls
+    ``run(cfg, run, writer)``, closes the writer and serialises the result. Exceptions are
+    caught and returned as the outcome's traceback.
+
+    A ``run`` that also takes a ``checkpoint_dir`` keyword gets ``task.checkpoint_dir``: it may
+    save its progress there while it works and, called again for the same run after an
+    interruption, continue from what it finds there. The logs of an earlier, interrupted attempt
+    are removed first, unless it left a checkpoint (a non-empty ``checkpoint_dir``): then the
+    resumed run appends to them. The runner removes the folder once the run's result is saved.
 
     Args:
         task: the run to execute.
@@ -189,15 +219,19 @@ def execute_task(task: RunTask) -> RunOutcome:
 
         torch.set_num_threads(1)
         module = importlib.import_module(task.module)
+        kwargs: dict[str, Any] = {}
+        if task.checkpoint_dir is not None and takes_checkpoint_dir(module.run):
+            kwargs["checkpoint_dir"] = task.checkpoint_dir
         writer = None
         if task.tb_dir is not None:
             from torch.utils.tensorboard import SummaryWriter
 
-            shutil.rmtree(task.tb_dir, ignore_errors=True)
+            if not (kwargs and has_checkpoint(task.checkpoint_dir)):
+                shutil.rmtree(task.tb_dir, ignore_errors=True)
             writer = SummaryWriter(log_dir=task.tb_dir)
         try:
             seed_everything(task.run.seed)
-            result = module.run(task.cfg, task.run, writer)
+            result = module.run(task.cfg, task.run, writer, **kwargs)
         finally:
             if writer is not None:
                 writer.close()

@@ -17,6 +17,7 @@ from experiments.runner import (
     NoResultsError,
     OutDirBusyError,
     Run,
+    RunTask,
     load_experiment,
     make_run_id,
     run_experiment,
@@ -93,6 +94,33 @@ SLOW = """
 
     def report(cfg, results, outdir):
         (outdir / "report.txt").write_text(" ".join(str(r["i"]) for r in results.values()))
+"""
+
+CHECKPOINTED = """
+    from dataclasses import dataclass
+    from pathlib import Path
+    from experiments.runner import Run
+
+    @dataclass
+    class Config:
+        n: int = 2
+
+    def runs(cfg):
+        return [Run.make(i, i=i) for i in range(cfg.n)]
+
+    def run(cfg, run, writer, checkpoint_dir=None):
+        # run 1 saves half its work, then dies; called again it finds that and finishes
+        ckpt = Path(checkpoint_dir)
+        writer.add_scalar("progress", 1.0, 1)
+        if run.seed == 1 and not (ckpt / "half.txt").exists():
+            ckpt.mkdir(parents=True)
+            (ckpt / "half.txt").write_text("half")
+            raise RuntimeError("cut off half-way")
+        done = (ckpt / "half.txt").read_text() if ckpt.exists() else ""
+        return {"i": run.params["i"], "resumed_from": done}
+
+    def report(cfg, results, outdir):
+        pass
 """
 
 
@@ -220,6 +248,35 @@ def test_failed_runs_are_recorded_and_others_kept(tmp_path, write_module, capsys
     assert "skipped 1 already done, running 3" in err
     assert "FAILED" in err and "  i=1,seed=1\n" in err and "  i=3,seed=3\n" in err
     assert _stats((out / "runs").iterdir()) == before
+
+
+def test_a_run_resumes_from_its_checkpoint(tmp_path, write_module):
+    name = write_module("checkpointed_exp", CHECKPOINTED)
+    out = tmp_path / "out"
+    with pytest.raises(ExperimentFailed, match="1 of 2 runs failed"):
+        run_experiment({"experiment": name}, out=out, quiet=True)
+    assert (out / "checkpoints" / "i=1,seed=1" / "half.txt").exists()
+    assert not (out / "checkpoints" / "i=0,seed=0").exists()
+    logs = {p.name for p in (out / "tb" / "i=1,seed=1").iterdir()}
+    results = run_experiment({"experiment": name}, out=out, quiet=True)
+    assert results == {
+        "i=0,seed=0": {"i": 0, "resumed_from": ""},
+        "i=1,seed=1": {"i": 1, "resumed_from": "half"},
+    }
+    assert not (out / "checkpoints" / "i=1,seed=1").exists()  # removed with the result saved
+    # the resumed run kept the logs of the attempt it continues, and added its own
+    assert logs < {p.name for p in (out / "tb" / "i=1,seed=1").iterdir()}
+
+
+def test_ray_tasks_get_checkpoints_only_on_a_shared_filesystem():
+    from experiments.runner.ray import RayBackend
+
+    task = RunTask("m", None, Run("a", 0), "out/tb/a", "out/checkpoints/a")
+    shipped = RayBackend(ship_files=True)._placed(task)
+    assert shipped.checkpoint_dir is None and shipped.tb_dir == "out/tb/a"
+    shared = RayBackend(ship_files=False)._placed(task)
+    assert shared.checkpoint_dir == os.path.abspath("out/checkpoints/a")
+    assert shared.tb_dir == os.path.abspath("out/tb/a")
 
 
 def test_changed_config_is_refused_unless_forced(tmp_path):
