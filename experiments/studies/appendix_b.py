@@ -43,6 +43,10 @@ seeds) as ``appendix_b.md``. With a TensorBoard writer each run also saves its m
 
     python -m experiments configs/appendix_b.yaml --workers 2
 
+A run checkpoints itself every ten policy iterations under ``<out>/checkpoints/<id>/``: stopped
+half-way (Ctrl-C, a lost machine), the same command continues it from its last checkpoint, and
+its record lists the timesteps where it did (``resumed_at``).
+
 Like every study, this module reads top to bottom (config, runs, training, report), which makes
 it longer than the library's modules.
 """
@@ -67,7 +71,7 @@ from experiments.studies.sb3_variants import (
     final_value,
     history_lists,
     make_variant,
-    train_variant,
+    train_run,
     variant_kwargs,
 )
 
@@ -274,7 +278,7 @@ _HISTORY_KEYS = (
 )
 
 
-def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
+def run(cfg: Config, run: Run, writer: Any, checkpoint_dir: str | None = None) -> dict[str, Any]:
     """Trains one variant on one task with one seed.
 
     Args:
@@ -282,12 +286,18 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
         run: carries ``seed`` and ``params`` ``env`` and ``algo``.
         writer: TensorBoard writer or ``None``; with ``cfg.save_model`` the model is saved into
             its directory as ``model.zip`` (and ``vecnormalize.pkl``).
+        checkpoint_dir: the runner's folder for this run's progress: every
+            [`CHECKPOINT_ITERATIONS`][experiments.studies.sb3_variants.CHECKPOINT_ITERATIONS]
+            iterations the model is saved there, and an interrupted run continues from it (see
+            [`train_run()`][experiments.studies.sb3_variants.train_run]); ``None``: one
+            uninterrupted ``learn``.
 
     Returns:
         ``env``, ``algo``, per-iteration lists ``timesteps``, ``return`` (NaN where no episode
         ended), ``entropy``, ``min_entropy`` and ``active_fraction`` (share of the rollout's
         states where the projection was active; NaN for unconstrained variants), and
-        ``final_return``, ``steps_per_s``.
+        ``final_return``, ``steps_per_s`` (of this attempt), ``resumed_at`` (timesteps at which
+        the run continued from a checkpoint; empty if it was never interrupted).
     """
     env_id, algo = str(run.params["env"]), str(run.params["algo"])
     kwargs = algo_kwargs(cfg, env_id, algo)
@@ -296,9 +306,10 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     )
     model = make_model(cfg, env_id, algo, venv, run.seed)
     start = time.perf_counter()
-    history = train_variant(model, cfg.total_timesteps, writer)
+    trained = train_run(model, cfg.total_timesteps, writer, checkpoint_dir)
     seconds = time.perf_counter() - start
-    record = history_lists(history, _HISTORY_KEYS)
+    model = trained.model
+    record = history_lists(trained.history, _HISTORY_KEYS)
     if writer is not None and cfg.save_model:
         model.save(Path(writer.log_dir) / "model.zip")
         if cfg.normalize:
@@ -309,7 +320,8 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
         "algo": algo,
         **record,
         "final_return": final_value(record["return"], cfg.final_window),
-        "steps_per_s": model.num_timesteps / seconds,
+        "steps_per_s": trained.timesteps_trained / seconds,
+        "resumed_at": trained.resumed_at,
     }
 
 

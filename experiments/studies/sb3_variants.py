@@ -7,22 +7,31 @@ r"""The five SB3 variants of Sec. 7, built and trained one way for every study a
 * ``PPO-BonusEnt``: PPO with an entropy bonus (``ent_coef``) instead of a constraint.
 
 `make_variant()` builds the model, `train_variant()` trains it and returns the
-per-iteration record that the studies store (`history_lists()`).
+per-iteration record that the studies store (`history_lists()`); `train_run()` does the same
+with checkpoints, so that a long run cut off half-way continues where it stopped.
 """
 
 from __future__ import annotations
 
 import copy
+import json
 import math
+import os
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 __all__ = [
     "ALGOS",
+    "CHECKPOINT_ITERATIONS",
+    "TrainedRun",
     "family",
     "final_value",
     "history_lists",
     "make_variant",
     "policy_kwargs_from_config",
+    "train_run",
     "train_variant",
     "variant_kwargs",
 ]
@@ -124,8 +133,35 @@ def make_variant(
     return cls(policy, env, seed=seed, device="cpu", verbose=0, **kw)
 
 
+CHECKPOINT_ITERATIONS = 10
+"""Policy iterations between two checkpoints of `train_run()` (20k steps at the MuJoCo
+settings: well under a minute of lost work per interrupted run, for a save of a few
+milliseconds)."""
+
+_CHECKPOINT_META = "checkpoint.json"
+
+
+@dataclass
+class TrainedRun:
+    """What `train_run()` returns.
+
+    Attributes:
+        model: the trained model (after a resume, the one loaded from the checkpoint).
+        history: one dict per policy iteration (see
+            [`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallback]).
+        resumed_at: the timesteps at which the run continued from a checkpoint (empty for a
+            run that was never interrupted).
+        timesteps_trained: environment steps of this call (all of them without a resume).
+    """
+
+    model: Any
+    history: list[dict[str, Any]]
+    resumed_at: list[int] = field(default_factory=list)
+    timesteps_trained: int = 0
+
+
 def train_variant(model: Any, total_timesteps: int, writer: Any = None) -> list[dict[str, Any]]:
-    """Trains ``model`` and returns its per-iteration metrics.
+    """Trains ``model`` in one ``learn`` call and returns its per-iteration metrics.
 
     Args:
         model: from `make_variant()`.
@@ -137,18 +173,129 @@ def train_variant(model: Any, total_timesteps: int, writer: Any = None) -> list[
         One dict per policy iteration (see
         [`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallback]).
     """
+    return train_run(model, total_timesteps, writer).history
+
+
+def train_run(
+    model: Any,
+    total_timesteps: int,
+    writer: Any = None,
+    checkpoint_dir: str | os.PathLike | None = None,
+    checkpoint_iterations: int = CHECKPOINT_ITERATIONS,
+) -> TrainedRun:
+    """Trains ``model`` for ``total_timesteps`` steps, with checkpoints if ``checkpoint_dir``
+    is given.
+
+    Without ``checkpoint_dir``: one ``learn`` call. With it, ``learn`` is called for
+    ``checkpoint_iterations`` policy iterations at a time (``reset_num_timesteps=False``), and
+    after each call the model (optimiser, entropy schedule and history included), the
+    ``VecNormalize`` statistics and the metrics so far are saved there. The pieces add up to the
+    same training as one call: the ``-Inq`` schedule is pinned to the iteration count of the
+    whole run (``entropy_end_iteration``), and the same seed gives the same parameters and
+    metrics (tested). Called again with a folder that holds a checkpoint, it loads it in place
+    of ``model`` and trains the remaining steps. The resumed part starts new episodes (the one in
+    progress at the checkpoint is not counted) and is seeded with the model's seed plus the
+    checkpoint's timesteps, so it is reproducible but not the run that the interruption cut off.
+
+    Args:
+        model: from `make_variant()`, on the environment to train on.
+        total_timesteps: environment steps of the whole run, ``>= 1``.
+        writer: TensorBoard ``SummaryWriter`` or None; SB3's logger (``train/*``, ``rollout/*``,
+            ``policy/*``) then writes TensorBoard events into its directory.
+        checkpoint_dir: folder of this run's checkpoint (created if missing), or ``None``.
+        checkpoint_iterations: policy iterations between checkpoints, ``>= 1``.
+
+    Returns:
+        The model, its per-iteration metrics and where it was resumed.
+
+    Raises:
+        ValueError: for ``total_timesteps < 1``, ``checkpoint_iterations < 1``, or a checkpoint
+            further on than ``total_timesteps`` (a different run's).
+    """
     from stable_baselines3.common.logger import configure
 
     from rl.callbacks import EntropyMetricsCallback
 
+    if total_timesteps < 1:
+        raise ValueError(f"total_timesteps must be >= 1, got {total_timesteps}")
+    if checkpoint_iterations < 1:
+        raise ValueError(f"checkpoint_iterations must be >= 1, got {checkpoint_iterations}")
+    inq = hasattr(model, "entropy_history")  # the -Inq variants record their own metrics
+    history: list[dict[str, Any]] = model.entropy_history if inq else []
+    resumed_at: list[int] = []
+    ckpt = None if checkpoint_dir is None else Path(checkpoint_dir)
+    if ckpt is not None and (ckpt / _CHECKPOINT_META).is_file():
+        model, history, resumed_at = _load_checkpoint(model, ckpt, total_timesteps)
+    start_timesteps = int(model.num_timesteps)
     if writer is not None:
         model.set_logger(configure(writer.log_dir, ["tensorboard"]))
-    if hasattr(model, "entropy_history"):  # the -Inq variants record their own
-        model.learn(total_timesteps)
-        return model.entropy_history
-    cb = EntropyMetricsCallback()
-    model.learn(total_timesteps, callback=cb)
-    return cb.history
+
+    def learn(steps: int, reset: bool) -> None:
+        callback = None if inq else EntropyMetricsCallback(history=history)
+        model.learn(steps, callback=callback, reset_num_timesteps=reset)
+
+    if ckpt is None:
+        learn(total_timesteps, reset=True)
+    else:
+        per_iteration = model.n_steps * model.n_envs
+        schedule = getattr(model, "entropy_schedule", None)
+        if schedule is not None and schedule.end_iteration is None:
+            # what one learn call of the whole run would do: end at its last iteration
+            schedule.end_iteration = math.ceil(total_timesteps / per_iteration)
+        piece = checkpoint_iterations * per_iteration
+        while model.num_timesteps < total_timesteps:
+            learn(min(piece, total_timesteps - model.num_timesteps), reset=False)
+            if model.num_timesteps < total_timesteps:
+                _save_checkpoint(model, ckpt, history, resumed_at)
+    return TrainedRun(model, history, resumed_at, int(model.num_timesteps) - start_timesteps)
+
+
+def _save_checkpoint(
+    model: Any, ckpt: Path, history: list[dict[str, Any]], resumed_at: list[int]
+) -> None:
+    """Writes the model and ``VecNormalize`` files under names with the timesteps, then the
+    metadata that names them (atomically), then removes older files: a crash at any point leaves
+    a complete checkpoint."""
+    ckpt.mkdir(parents=True, exist_ok=True)
+    steps = int(model.num_timesteps)
+    names = {"model": f"model_{steps}.zip"}
+    model.save(ckpt / names["model"])
+    vec = model.get_vec_normalize_env()
+    if vec is not None:
+        names["vecnormalize"] = f"vecnormalize_{steps}.pkl"
+        vec.save(str(ckpt / names["vecnormalize"]))
+    meta = {"timesteps": steps, **names, "history": history, "resumed_at": resumed_at}
+    tmp = ckpt / f".{_CHECKPOINT_META}.tmp"
+    tmp.write_text(json.dumps(meta), encoding="utf-8")
+    os.replace(tmp, ckpt / _CHECKPOINT_META)
+    for path in ckpt.iterdir():
+        if path.name not in (_CHECKPOINT_META, *names.values()):
+            path.unlink()
+
+
+def _load_checkpoint(
+    model: Any, ckpt: Path, total_timesteps: int
+) -> tuple[Any, list[dict[str, Any]], list[int]]:
+    """The model of the checkpoint (on ``model``'s environment, its ``VecNormalize`` statistics
+    restored, new episodes, reseeded), its metrics, and the resume timesteps with this one."""
+    meta = json.loads((ckpt / _CHECKPOINT_META).read_text(encoding="utf-8"))
+    steps = int(meta["timesteps"])
+    if steps > total_timesteps:
+        raise ValueError(
+            f"the checkpoint in {ckpt} is at {steps} timesteps, beyond total_timesteps="
+            f"{total_timesteps}: it belongs to another run; remove it to start again"
+        )
+    env = model.get_env()
+    loaded = type(model).load(ckpt / meta["model"], env=env, device=model.device)
+    vec = loaded.get_vec_normalize_env()
+    if vec is not None and "vecnormalize" in meta:
+        with open(ckpt / meta["vecnormalize"], "rb") as f:
+            saved = pickle.load(f)  # noqa: S301 - our own file, written by _save_checkpoint
+        vec.obs_rms, vec.ret_rms = saved.obs_rms, saved.ret_rms
+    loaded._last_obs = None  # the environment is new: the next learn resets it
+    loaded.set_random_seed((0 if loaded.seed is None else loaded.seed) + steps)
+    history = loaded.entropy_history if hasattr(loaded, "entropy_history") else meta["history"]
+    return loaded, history, [*meta["resumed_at"], steps]
 
 
 def history_lists(history: list[dict[str, Any]], keys: tuple[str, ...]) -> dict[str, list]:

@@ -46,6 +46,7 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
         assert res["timesteps"] == [256, 512]
         assert all(math.isfinite(r) for r in res["return"])
         assert math.isfinite(res["final_return"])
+        assert res["resumed_at"] == []
         if res["algo"].endswith("-Inq"):
             start, end = res["min_entropy"]
             assert start == pytest.approx(0.5 * d * math.log(2 * math.pi * math.e))  # H0
@@ -60,6 +61,7 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
         results["env=Hopper-v5,algo=PPO-BonusEnt,seed=0"]["entropy"][1]
         > (results["env=Hopper-v5,algo=PPO,seed=0"]["entropy"][1])
     )
+    assert not any((out / "checkpoints").iterdir())  # each removed with its record saved
     table = (out / "appendix_b.md").read_text()
     for algo in ALGOS:
         assert f"| {algo} " in table
