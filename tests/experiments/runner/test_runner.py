@@ -51,17 +51,23 @@ SEEDED = """
         (outdir / "report.json").write_text(str(sorted(results)))
 """
 
-FAILING = """
+INDEXED_RUNS = """
     from dataclasses import dataclass
+    from pathlib import Path
     from experiments.runner import Run
 
     @dataclass
     class Config:
-        n: int = 4
+        n: int = {n}
 
     def runs(cfg):
         return [Run.make(i, i=i) for i in range(cfg.n)]
+"""
+"""Head of a toy experiment with ``n`` runs ``i=0..n-1`` (``n`` filled in by ``format``)."""
 
+FAILING = (
+    INDEXED_RUNS.format(n=4)
+    + """
     def run(cfg, run, writer):
         if run.seed == 1:
             raise RuntimeError("boom in run one")
@@ -74,6 +80,7 @@ FAILING = """
     def report(cfg, results, outdir):
         (outdir / "report.txt").write_text("reported")
 """
+)
 
 SLOW = """
     import time
@@ -96,18 +103,9 @@ SLOW = """
         (outdir / "report.txt").write_text(" ".join(str(r["i"]) for r in results.values()))
 """
 
-CHECKPOINTED = """
-    from dataclasses import dataclass
-    from pathlib import Path
-    from experiments.runner import Run
-
-    @dataclass
-    class Config:
-        n: int = 2
-
-    def runs(cfg):
-        return [Run.make(i, i=i) for i in range(cfg.n)]
-
+CHECKPOINTED = (
+    INDEXED_RUNS.format(n=2)
+    + """
     def run(cfg, run, writer, checkpoint_dir=None):
         # run 1 saves half its work, then dies; called again it finds that and finishes
         ckpt = Path(checkpoint_dir)
@@ -122,6 +120,7 @@ CHECKPOINTED = """
     def report(cfg, results, outdir):
         pass
 """
+)
 
 
 def _write_config(path: Path, data: dict) -> Path:
