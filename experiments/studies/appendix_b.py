@@ -436,6 +436,7 @@ def _claims_text(
     mean of the per-task probabilities), with 95% stratified-bootstrap intervals; and the
     final return's IQM per task. Writes ``appendix_b_claims.png``."""
     from experiments.studies.statistics import (
+        MIN_RUNS_FOR_VERDICT,
         compare,
         comparison_figure,
         comparison_table,
@@ -469,6 +470,6 @@ def _claims_text(
         + markdown_table(["variant", *complete], iqm_rows)
         + "\nDoes the entropy bound help? Probability that a run of X ends above a run of Y "
         "(per task, and the mean over the tasks), with its 95% stratified-bootstrap interval "
-        "(rliable); a claim holds when the interval lies above 0.5.\n\n"
-        + markdown_table(headers, rows)
+        "(rliable); a claim holds when the interval lies above 0.5, and needs at least "
+        f"{MIN_RUNS_FOR_VERDICT} runs of each variant per task.\n\n" + markdown_table(headers, rows)
     )

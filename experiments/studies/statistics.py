@@ -6,7 +6,8 @@ the probability of improvement is
 $P(X > Y) = \frac1M\sum_m \frac1{N_xN_y}\sum_{i,j}[\mathbb 1(x_{m,i} > y_{m,j}) +
 \tfrac12\mathbb 1(x_{m,i} = y_{m,j})]$ (Agarwal et al., *Deep reinforcement learning at the edge
 of the statistical precipice*, 2021); the claim "X improves on Y" holds when the whole 95%
-interval of $P(X > Y)$ lies above 0.5, and "X is worse" when it lies below. The IQM is the mean of
+interval of $P(X > Y)$ lies above 0.5, and "X is worse" when it lies below, given at least
+`MIN_RUNS_FOR_VERDICT` runs of each per task. The IQM is the mean of
 the middle 50% of the runs (per task; reported per task, since returns of different tasks are
 on different scales).
 """
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
+    "MIN_RUNS_FOR_VERDICT",
     "Comparison",
     "compare",
     "comparison_figure",
@@ -28,6 +30,14 @@ __all__ = [
     "interquartile_means",
     "verdict",
 ]
+
+
+MIN_RUNS_FOR_VERDICT = 3
+"""Runs of each variant per task below which no verdict is given. When every run of X ends
+above every run of Y, every bootstrap resample says so too and the interval shrinks to
+$[1, 1]$, whatever the number of runs; the exact (Mann-Whitney) chance of that ordering under no
+difference is $1/\binom{2n}{n}$: 1/2 for one run each, 1/6 for two, 1/20 for three, the fewest
+at which it falls to 5%."""
 
 
 @dataclass(frozen=True)
@@ -53,7 +63,10 @@ class Comparison:
 
 def verdict(comparison: Comparison) -> str:
     """``"X better"`` if the interval lies above 0.5, ``"X worse"`` below, else ``"no
-    difference shown"``."""
+    difference shown"``; ``"too few runs (n < 3)"`` with fewer than `MIN_RUNS_FOR_VERDICT`
+    runs per task."""
+    if comparison.runs < MIN_RUNS_FOR_VERDICT:
+        return f"too few runs ({comparison.runs} < {MIN_RUNS_FOR_VERDICT})"
     if comparison.low > 0.5:
         return f"{comparison.x} better"
     if comparison.high < 0.5:
@@ -162,7 +175,8 @@ def comparison_figure(comparisons: Sequence[Comparison], path: Path, title: str 
     fig = Figure(figsize=(6.5, 0.45 * max(len(comparisons), 1) + 1.4), layout="constrained")
     ax = fig.subplots()
     for i, c in enumerate(comparisons):
-        color = "C2" if c.low > 0.5 else "C3" if c.high < 0.5 else "C7"
+        judged = c.runs >= MIN_RUNS_FOR_VERDICT
+        color = "C2" if judged and c.low > 0.5 else "C3" if judged and c.high < 0.5 else "C7"
         ax.plot([c.low, c.high], [i, i], color=color, lw=5, solid_capstyle="butt", alpha=0.7)
         # a point interval (every run of X below every run of Y) stays visible at the axis' edge
         ax.plot([c.probability], [i], "o", color=color, ms=6, clip_on=False)

@@ -121,5 +121,6 @@ def test_report_with_partial_results(tmp_path, capsys):
     assert rows["PPO-Inq (mixture)"][0] == "2"
     claim = [line for line in out.splitlines() if line.startswith("| PPO-Inq (mixture) | PPO ")]
     cells = [c.strip() for c in claim[0].strip("|").split("|")]
-    assert cells[2:] == ["2", "1.00 [1.00, 1.00]", "PPO-Inq (mixture) better"]
+    # both runs above every PPO run, which two runs cannot make a verdict of
+    assert cells[2:] == ["2", "1.00 [1.00, 1.00]", "too few runs (2 < 3)"]
     assert (tmp_path / "fig2.png").exists() and (tmp_path / "fig2_claims.png").exists()
