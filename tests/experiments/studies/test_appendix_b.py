@@ -61,7 +61,7 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
         results["env=Hopper-v5,algo=PPO-BonusEnt,seed=0"]["entropy"][1]
         > (results["env=Hopper-v5,algo=PPO,seed=0"]["entropy"][1])
     )
-    assert not any((out / "checkpoints").iterdir())  # each removed with its record saved
+    assert list((out / "checkpoints").glob("*")) == []  # none left once the records are saved
     table = (out / "appendix_b.md").read_text()
     for algo in ALGOS:
         assert f"| {algo} " in table
