@@ -233,19 +233,23 @@ def _load_result(path: Path, run: Run) -> dict | None:
 
 
 @contextmanager
-def _locked(out: Path) -> Iterator[None]:
+def _locked(out: Path, busy_ok: bool = False) -> Iterator[bool]:
+    """Holds ``out``'s lock; yields whether it got it (False only with ``busy_ok``)."""
     try:
         import fcntl
     except ImportError:  # not POSIX: no lock
-        yield
+        yield True
         return
-    with open(out / ".lock", "w") as f:
+    with open(out / ".lock", "a") as f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as e:
+            if busy_ok:
+                yield False
+                return
             raise OutDirBusyError(f"another runner is using {out} (lock {out / '.lock'})") from e
         try:
-            yield
+            yield True
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
 
@@ -330,7 +334,8 @@ def run_experiment(
             relative to the working directory.
         backend: where to execute runs; default ``LocalBackend(workers)``.
         report_only: run nothing; call ``report`` on the results already on disk (a warning
-            lists missing runs).
+            lists missing runs). Allowed while another runner works in ``out``: results are
+            written atomically, so the report shows the runs finished so far.
         force: accept a config that differs from ``<out>/config.yaml`` (see module docstring).
         quiet: no progress bar (it is also off when stderr is not a terminal).
         tensorboard: give each run a ``SummaryWriter`` at ``<out>/tb/<id>``; else ``None``.
@@ -344,7 +349,7 @@ def run_experiment(
             one in ``out``).
         ExperimentFailed: after all runs finished, if some raised; their ids and tracebacks are
             attached and logged, no result file is written for them and no report is made.
-        OutDirBusyError: another runner holds ``out``.
+        OutDirBusyError: another runner holds ``out`` (not raised with ``report_only``).
         NoResultsError: ``report_only`` and no result on disk.
         ValueError: bad ``workers``, or ``runs(cfg)`` returned bad runs.
     """
@@ -359,10 +364,15 @@ def run_experiment(
     runs_dir = out_dir / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     resolved = exp.resolved()
-    with _locked(out_dir), _log_to(out_dir / "runner.log"):
+    with _locked(out_dir, busy_ok=report_only) as owner, _log_to(out_dir / "runner.log"):
         _check_unchanged(out_dir, resolved, force)
-        for stale in runs_dir.glob(".*.tmp"):
-            stale.unlink()
+        if owner:  # without the lock a .tmp file may be the other runner writing a result
+            for stale in runs_dir.glob(".*.tmp"):
+                stale.unlink()
+        else:
+            log.info(
+                "%s: another runner is using %s; reporting on its finished runs", exp.name, out_dir
+            )
         done: dict[str, dict] = {}
         for r in runs:
             result = _load_result(runs_dir / f"{r.id}.json", r)

@@ -330,15 +330,24 @@ def test_bad_runs_are_rejected(tmp_path, write_module):
         run_experiment({"experiment": name}, out=tmp_path / "o")
 
 
-def test_busy_out_dir_is_refused(tmp_path):
+def test_busy_out_dir_is_refused_but_can_be_reported_on(tmp_path):
     import fcntl
 
     out = tmp_path / "out"
-    out.mkdir()
+    results = run_experiment(DEMO_SMOKE, tensorboard=False, out=out)
+    (out / "demo.md").unlink()
+    half_written = out / "runs" / ".sigma=0.5,seed=1.json.123.tmp"
+    half_written.write_text("{")
     with open(out / ".lock", "w") as f:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         with pytest.raises(OutDirBusyError, match="another runner"):
             run_experiment(DEMO_SMOKE, out=out)
+        assert run_experiment(DEMO_SMOKE, out=out, report_only=True) == results
+    assert (out / "demo.md").exists()
+    assert half_written.exists()  # the other runner's, not stale
+    assert "another runner is using" in (out / "runner.log").read_text()
+    run_experiment(DEMO_SMOKE, tensorboard=False, out=out)
+    assert not half_written.exists()  # stale once the lock is free
 
 
 def test_cli_help_and_list(capsys):
