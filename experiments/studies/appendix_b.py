@@ -332,8 +332,10 @@ def _pad(curves: list[list[float]]) -> np.ndarray:
 
 
 def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
-    """Writes ``appendix_b.png`` (return per iteration, entropy of the first run) and
-    ``appendix_b.md`` (final returns, mean +/- std over seeds), and prints the table.
+    """Writes ``appendix_b.png`` (return per iteration, entropy of the first run),
+    ``appendix_b.md`` (final returns, mean +/- std over seeds; how close the -Inq policies stay to
+    the bound; where every variant's entropy ends; the claims with their intervals) and
+    ``appendix_b_claims.png``, and prints the tables.
 
     Args:
         cfg: the config.
@@ -423,10 +425,48 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             "bound, i.e. the constraint binds.\n\n"
         )
         text += markdown_table(["entropy - bound (step)", *envs], gap_rows)
+    text += _end_entropy_text(cfg, by_key, envs, algos)
     text += _claims_text(cfg, by_key, envs, outdir)
     with open(outdir / "appendix_b.md", "w", encoding="utf-8") as f:
         f.write(text)
     print(text)
+
+
+def _end_entropy_text(
+    cfg: Config,
+    by_key: dict[tuple[str, str], list[tuple[int, dict]]],
+    envs: list[str],
+    algos: list[str],
+) -> str:
+    """Where each variant's entropy ends (mean of the last ``cfg.final_window`` iterations, mean
+    over seeds) and where the ``-Inq`` bound ends, to tell whether the bound still holds the
+    policies above where the unconstrained ones go."""
+    rows = []
+    for algo in algos:
+        row: list[Any] = [algo]
+        for env in envs:
+            ends = [
+                float(np.mean(np.asarray(r["entropy"], dtype=float)[-cfg.final_window :]))
+                for _, r in by_key.get((env, algo), [])
+            ]
+            row.append(f"{np.mean(ends):.2f}" if ends else "n/a")
+        rows.append(row)
+    bound_row: list[Any] = ["bound at the end (-Inq)"]
+    for env in envs:
+        bounds = [
+            float(r["min_entropy"][-1])
+            for algo in algos
+            if algo.endswith("-Inq")
+            for _, r in by_key.get((env, algo), [])
+        ]
+        bound_row.append(f"{bounds[0]:.2f}" if bounds else "n/a")
+    if all(cell == "n/a" for cell in bound_row[1:]):
+        return ""
+    return (
+        f"\nPolicy entropy at the end of training (mean of the last {cfg.final_window} "
+        "iterations, mean over seeds), in nats, and the end of the -Inq bound:\n\n"
+        + markdown_table(["entropy at the end", *envs], [*rows, bound_row])
+    )
 
 
 def _claims_text(

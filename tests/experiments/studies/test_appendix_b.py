@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import pytest
 
@@ -65,6 +66,10 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
     table = (out / "appendix_b.md").read_text()
     for algo in ALGOS:
         assert f"| {algo} " in table
+    bound_end = results["env=Hopper-v5,algo=PPO-Inq,seed=0"]["min_entropy"][-1]
+    ppo_end = sum(results["env=Hopper-v5,algo=PPO,seed=0"]["entropy"]) / 2  # both of its iterations
+    assert re.search(rf"\| bound at the end \(-Inq\) +\| {bound_end:.2f} ", table)
+    assert re.search(rf"\| PPO +\| {ppo_end:.2f} ", table)
     assert (out / "appendix_b.png").stat().st_size > 10_000
     stamp = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.json")}
     again = run_experiment(config, out=out, quiet=True)  # resumes: nothing is redone
