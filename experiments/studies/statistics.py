@@ -15,7 +15,8 @@ on different scales).
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,6 +75,24 @@ def verdict(comparison: Comparison) -> str:
     return "no difference shown"
 
 
+@contextmanager
+def _seeded_bootstrap(seed: int) -> Iterator[None]:
+    """Seeds rliable's resampling and restores NumPy's global state afterwards.
+
+    rliable's `StratifiedBootstrap` draws its indices from the global ``np.random``, not from
+    the ``random_state`` it is given, so without this the intervals change from one process to
+    the next.
+    """
+    state = np.random.get_state()  # noqa: NPY002 (rliable reads the legacy global state)
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes
+            warnings.simplefilter("ignore", FutureWarning)
+            yield
+    finally:
+        np.random.set_state(state)  # noqa: NPY002
+
+
 def _matrix(scores: Sequence[Sequence[float]]) -> np.ndarray:
     """Per-task runs ``[tasks][runs]`` as rliable's ``[runs, tasks]`` (tasks must have equal
     run counts: the longer ones are cut to the shortest, NaN runs dropped first)."""
@@ -111,8 +130,7 @@ def compare(
         if x not in scores or y not in scores:
             continue
         mx, my = _matrix(scores[x]), _matrix(scores[y])
-        with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes
-            warnings.simplefilter("ignore", FutureWarning)
+        with _seeded_bootstrap(seed):
             point, interval = rly.get_interval_estimates(
                 {"p": (mx, my)},
                 metrics.probability_of_improvement,
@@ -138,8 +156,7 @@ def interquartile_means(
         rows = []
         for task in tasks:
             runs = _matrix([task])
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", FutureWarning)
+            with _seeded_bootstrap(seed):
                 point, interval = rly.get_interval_estimates(
                     {"v": runs},
                     lambda x: np.array([metrics.aggregate_iqm(x)]),
