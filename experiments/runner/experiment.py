@@ -243,15 +243,18 @@ def _locked(out: Path, busy_ok: bool = False) -> Iterator[bool]:
     with open(out / ".lock", "a") as f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            owner = True
         except BlockingIOError as e:
-            if busy_ok:
-                yield False
-                return
-            raise OutDirBusyError(f"another runner is using {out} (lock {out / '.lock'})") from e
+            if not busy_ok:
+                raise OutDirBusyError(
+                    f"another runner is using {out} (lock {out / '.lock'})"
+                ) from e
+            owner = False
         try:
-            yield True
+            yield owner
         finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+            if owner:
+                fcntl.flock(f, fcntl.LOCK_UN)
 
 
 @contextmanager
