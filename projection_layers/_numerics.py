@@ -1,5 +1,6 @@
 """Numerically safe building blocks shared by the projections: a log-sum of two exponentials
-with finite second derivatives, and the one root finder that every exact variant uses."""
+with finite second derivatives, and the one root finder that every exact variant and the dual
+solves of the direct search (``rl.search``'s REPS and MORE) use."""
 
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ def bracketed_newton(
     hi: Tensor,
     steps: int,
     feasible_end: bool = False,
-    tol: float | None = None,
+    tol: float | Tensor | None = None,
     start: Tensor | None = None,
 ) -> Tensor | tuple[Tensor, Tensor, Tensor]:
     r"""Root of an increasing ``F`` in ``[lo, hi]`` (``F(lo) <= 0 <= F(hi)``), elementwise.
@@ -63,7 +64,8 @@ def bracketed_newton(
     fixed number of steps and no data-dependent Python branch, so it runs under
     ``torch.func.vmap`` and ``torch.compile(fullgraph=True)``; with ``tol``, in plain eager mode
     only, it stops early once $|F| \le$ ``tol`` everywhere (one host synchronisation per step,
-    for solves whose step count varies widely with the input).
+    for solves whose step count varies widely with the input); a tensor ``tol`` (``lo``'s shape)
+    sets it per element, ``inf`` where an element must not hold the others back.
 
     Returns:
         The last point; with ``feasible_end``, ``(last point, left end of the final bracket (the

@@ -14,6 +14,7 @@ and output.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -196,19 +197,55 @@ class SearchDistribution:
 
 
 def standardize(returns: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    r"""Standardize returns per batch element: $y = (f - \bar f)/s$.
+    r"""Standardize returns per batch element: $y = (f - \bar f)/s$, for any finite returns.
+
+    The returns are shifted by their maximum and divided by the largest distance from it before
+    the mean and standard deviation are taken (with the halved returns, so that the difference
+    of two finite returns stays finite): no intermediate overflows or underflows, whatever the
+    scale of f, and $c f$ gives the same y as f up to rounding for every $c > 0$.
 
     Args:
-        returns: ``[B, K]``.
+        returns: ``[B, K]``, finite.
 
     Returns:
-        ``(y, mean, scale)`` with ``mean, scale [B, 1]``; ``scale`` is the (biased) standard
-        deviation, replaced by 1 where all K returns are equal (then y = 0).
+        ``(y, mean, scale)`` with ``mean, scale [B, 1]`` in the units of the returns;
+        ``scale`` is the (biased) standard deviation. Returns whose standard deviation is at
+        most the rounding level ``finfo.eps * max|f|`` count as constant: there ``y = 0`` and
+        ``scale = 1``.
     """
-    mean = returns.mean(-1, keepdim=True)
-    std = returns.std(-1, keepdim=True, correction=0)
-    tiny = torch.finfo(returns.dtype).eps * returns.abs().amax(-1, keepdim=True)
-    varies = std > tiny
+    half = 0.5 * returns
+    top = half.amax(-1, keepdim=True)
+    below = half - top
+    width = (-below).amax(-1, keepdim=True)
+    unit = torch.where(width > 0, width, torch.ones_like(width))
+    e = below / unit
+    e_mean = e.mean(-1, keepdim=True)
+    e_std = e.std(-1, keepdim=True, correction=0)
+    std = (2.0 * e_std) * width
+    varies = std > torch.finfo(returns.dtype).eps * returns.abs().amax(-1, keepdim=True)
     scale = torch.where(varies, std, torch.ones_like(std))
-    y = torch.where(varies, (returns - mean) / scale, torch.zeros_like(returns))
+    y = torch.where(varies, (e - e_mean) / torch.where(varies, e_std, 1.0), 0.0)
+    mean = 2.0 * (top + width * e_mean)
     return y, mean, scale
+
+
+def count_steps(
+    fn: Callable[[Tensor], tuple[Tensor, Tensor]], accept: Tensor, done: Tensor
+) -> tuple[Callable[[Tensor], tuple[Tensor, Tensor]], Tensor]:
+    """``fn`` of a root solve (``v -> (F(v), F'(v))``) wrapped to count the iterations per
+    element: the evaluations before ``|F| <= accept`` first held there (none where ``done``).
+
+    Returns:
+        ``(wrapped fn, count)``; ``count`` (long, ``done``'s shape) is updated in place by each
+        call of the wrapped fn.
+    """
+    done = done.clone()
+    count = torch.zeros(done.shape, dtype=torch.long)
+
+    def counted(v: Tensor) -> tuple[Tensor, Tensor]:
+        val, slope = fn(v)
+        done.logical_or_(val.abs() <= accept)
+        count.add_((~done).long())
+        return val, slope
+
+    return counted, count

@@ -45,16 +45,32 @@ $$
 
 the smallest s for which $\mathcal H(q) - \mathcal H(\pi) = -\tfrac12\sum_i\log(s/a_i)
 \le \beta$. What remains is the convex one-dimensional dual $\tilde g(\eta) =
-g(\eta, \omega^*(\eta))$ with $\tilde g'(\eta) = \epsilon - \mathrm{KL}$, so the KL along
-$\omega^*(\eta)$ decreases monotonically in $\eta$; it is solved by Newton's method
-on $\log\mathrm{KL} = \log\epsilon$ in $u = \log(\eta-\eta_{\min})$, safeguarded by
-bisection inside a bracket whose upper end always satisfies the KL bound (batched).
+g(\eta, \omega^*(\eta))$ with $\tilde g'(\eta) = \epsilon - \mathrm{KL}$ (partial
+minimization keeps convexity), so $\tilde g'' \ge 0$ and the KL along $\omega^*(\eta)$
+decreases monotonically in $\eta$. The root of
+
+$$
+F(w) = \log\mathrm{KL}(\pi_{\eta}\|q) - \log\epsilon(1-\mathrm{tol}),\qquad
+w = -\log(\eta - \eta_{\min}),
+$$
+
+increasing in w, is found by safeguarded Newton steps with the analytic $F'(w)$, falling back
+to bisection inside a bracket whose left end always satisfies the KL bound (batched), with the
+root finder that the projection layers use (``projection_layers._numerics.bracketed_newton``).
+In w, F is nearly linear at both ends: $\mathrm{KL} \propto (\eta-\eta_{\min})^{-2}$ near
+$\eta_{\min}$ (where $\tilde\mu$ diverges) and $\propto \eta^{-2}$ for large
+$\eta$.
 
 **Guarantee.** The entropy bound holds by construction of $\omega^*$. The KL target is
 $\epsilon(1-\mathrm{tol})$, and an unconverged solve returns the feasible end of its
 bracket. Finally KL and entropy loss of the returned Gaussian are recomputed in the original
 coordinates; where either bound is exceeded (a numerical failure) the update falls back to the
 bracket's feasible end, and if that also fails, keeps q (``fallback`` is 1 or 2).
+
+References: A. Abdolmaleki, R. Lioutikov, J. Peters, N. Lau, L. P. Reis, G. Neumann,
+"Model-Based Relative Entropy Stochastic Search", NeurIPS 2015 (the model, the closed-form
+update and its dual); R. Akrour, J. Peters, G. Neumann, "Constraint-Space Projection Direct
+Policy Search" (Eqs. 2-3, Sec. 4).
 """
 
 from __future__ import annotations
@@ -64,8 +80,9 @@ import math
 import torch
 from torch import Tensor
 
+from projection_layers._numerics import bracketed_newton
 from projection_layers.functional import gaussian_entropy, gaussian_kl
-from rl.search.base import SearchDistribution, check_eps, standardize
+from rl.search.base import SearchDistribution, check_eps, count_steps, standardize
 from rl.search.samples import whiten
 
 
@@ -107,6 +124,30 @@ def fit_quadratic(z: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor, T
     return 0.5 * (upper + upper.mT), c[:, 1 : 1 + d], c[:, 0]
 
 
+def fit_whitened(
+    theta: Tensor, returns: Tensor, mean: Tensor, scale_tril: Tensor, ridge: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    r"""MORE's model fit: `fit_quadratic` on the samples whitened with ``mean``/``scale_tril``
+    and the standardized returns (`standardize`).
+
+    Args:
+        theta: ``[B, K, d]``.
+        returns: ``[B, K]``.
+        mean: ``[B, d]``.
+        scale_tril: ``[B, d, d]``.
+        ridge: the ridge penalty (> 0).
+
+    Returns:
+        ``(R [B, d, d], r [B, d], r0 [B], mean [B, 1], scale [B, 1])``: the model of the
+        standardized returns in whitened coordinates and the standardization
+        $f = \bar f + s_f y$.
+    """
+    z = whiten(theta, mean, scale_tril)
+    y, y_mean, y_scale = standardize(returns)
+    big_r, small_r, r0 = fit_quadratic(z, y, ridge)
+    return big_r, small_r, r0, y_mean, y_scale
+
+
 def quadratic_model(
     theta: Tensor, returns: Tensor, mean: Tensor, scale_tril: Tensor, ridge: float = 1e-6
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -128,9 +169,7 @@ def quadratic_model(
     Returns:
         ``(R [B, d, d], r [B, d], r0 [B])``.
     """
-    z = whiten(theta, mean, scale_tril)
-    y, y_mean, y_scale = standardize(returns)
-    rz, lz, cz = fit_quadratic(z, y, ridge)
+    rz, lz, cz, y_mean, y_scale = fit_whitened(theta, returns, mean, scale_tril, ridge)
     eye = torch.eye(mean.shape[-1], dtype=mean.dtype).expand_as(scale_tril)
     m = torch.linalg.solve_triangular(scale_tril, eye, upper=False)
     s = y_scale.squeeze(-1)
@@ -182,12 +221,14 @@ def more_dual(
 
 
 class _Solution:
-    """MORE's Gaussian (eigenbasis of R, whitened coordinates) at ``eta = eta_min + exp(u)``."""
+    """MORE's Gaussian (eigenbasis of R, whitened coordinates) at ``eta = eta_min + exp(-w)``,
+    with ``omega = omega*(eta)``; ``dkl_dw`` is the derivative of its KL along w."""
 
-    def __init__(self, u: Tensor, gap: Tensor, eta_min: Tensor, rt: Tensor, beta: float) -> None:
+    def __init__(self, w: Tensor, rho: Tensor, rt: Tensor, beta: float) -> None:
         d = rt.shape[-1]
-        e = u.exp()
-        a = gap + e.unsqueeze(-1)
+        eta_min = _eta_min(rho)
+        e = (-w).exp()
+        a = (eta_min.unsqueeze(-1) - 2.0 * rho) + e.unsqueeze(-1)
         log_a = torch.log(a)
         self.eta = eta_min + e
         log_s_min = (log_a.sum(-1) - 2.0 * beta) / d
@@ -204,7 +245,60 @@ class _Solution:
         dmu = -rt / a.square()
         dvar = ds.unsqueeze(-1) / a - s.unsqueeze(-1) / a.square()
         dkl_deta = (self.mu * dmu).sum(-1) + 0.5 * ((1.0 - 1.0 / self.var) * dvar).sum(-1)
-        self.dkl_du = dkl_deta * e
+        self.dkl_dw = -dkl_deta * e
+
+
+def _eta_min(rho: Tensor) -> Tensor:
+    """The smallest admissible eta, ``max(0, 2 max(rho))``, ``[B]``."""
+    return (2.0 * rho.amax(-1)).clamp_min(0.0)
+
+
+def solve_more_dual(
+    rho: Tensor, rt: Tensor, eps: float, beta: float, tol: float = 1e-9, max_iter: int = 100
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""Solve MORE's one-dimensional dual $\tilde g(\eta)$ (module docstring) in
+    $w = -\log(\eta - \eta_{\min})$.
+
+    The bracket is $\eta - \eta_{\min} \in [10^{-10}c, 10^{10}c]$ with
+    $c = 1 + \max_i|\rho_i| + \|\tilde r\|$ (the model's size); it starts at the bracket's
+    middle. Where the KL at the smallest $\eta$ is already below the target, the bound is
+    inactive and that $\eta$ is the answer.
+
+    Args:
+        rho: eigenvalues of R ``[B, d]``.
+        rt: $\tilde r = U^Tr$ ``[B, d]``.
+        eps: the KL bound.
+        beta: the entropy bound (``inf``: none).
+        tol: relative tolerance; the KL target is ``eps * (1 - tol)``, reached within
+            ``0.5 * tol * eps``.
+        max_iter: the most Newton/bisection iterations.
+
+    Returns:
+        ``(w, w_feasible, iterations)``, each ``[B]``: the solution (the root where the solve
+        converged, else the feasible end of the bracket), the feasible end of the bracket (KL
+        below the target) and the iterations per element.
+    """
+    size = 1.0 + rho.abs().amax(-1) + rt.norm(dim=-1)
+    lo = -torch.log(1e10 * size)
+    hi = -torch.log(1e-10 * size)
+    target = eps * (1.0 - tol)
+    log_target = math.log(target)
+
+    def fn(w: Tensor) -> tuple[Tensor, Tensor]:
+        sol = _Solution(w, rho, rt, beta)
+        kl = sol.kl.clamp_min(torch.finfo(w.dtype).tiny)
+        return torch.log(kl) - log_target, sol.dkl_dw / kl
+
+    inactive = fn(hi)[0] <= 0
+    # |log(KL / target)| <= log1p(x) implies |KL - target| <= x * target = 0.5 * tol * eps
+    accept = math.log1p(0.5 * tol / (1.0 - tol))
+    accept_t = torch.where(inactive, math.inf, accept)
+    counted, iterations = count_steps(fn, accept_t, inactive)
+    v, feasible, _ = bracketed_newton(
+        counted, lo, hi, max_iter, feasible_end=True, tol=accept_t, start=0.5 * (lo + hi)
+    )
+    w = torch.where(fn(v)[0].abs() <= accept, v, feasible)
+    return torch.where(inactive, hi, w), torch.where(inactive, hi, feasible), iterations
 
 
 class MORE(SearchDistribution):
@@ -264,79 +358,15 @@ class MORE(SearchDistribution):
         self.tol = float(tol)
 
     def _update(self, theta: Tensor, returns: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        q_mean, q_tril = self._mean, self._scale_tril
-        b, d = q_mean.shape
-        z = whiten(theta, q_mean, q_tril)
-        y, y_mean, y_scale = standardize(returns)
-        big_r, small_r, r0 = fit_quadratic(z, y, self.ridge)
+        big_r, small_r, r0, y_mean, y_scale = fit_whitened(
+            theta, returns, self._mean, self._scale_tril, self.ridge
+        )
         rho, vecs = torch.linalg.eigh(big_r)
         rt = (vecs.mT @ small_r.unsqueeze(-1)).squeeze(-1)
-        slack = 100.0 * torch.finfo(self.dtype).eps
-        beta = self.beta - slack if math.isfinite(self.beta) else math.inf
-        beta = max(beta, 0.0)
-        eta_min = (2.0 * rho.amax(-1)).clamp_min(0.0)
-        gap = eta_min.unsqueeze(-1) - 2.0 * rho
-        size = 1.0 + rho.abs().amax(-1) + rt.norm(dim=-1)
-        lo = torch.log(1e-10 * size)
-        hi = torch.log(1e10 * size)
-        target = self.eps * (1.0 - self.tol)
-        log_target = math.log(target)
-
-        sol_lo = _Solution(lo, gap, eta_min, rt, beta)
-        done = sol_lo.kl <= target
-        converged = done.clone()
-        t = torch.where(done, lo, 0.5 * (lo + hi))
-        iters = torch.zeros(b, dtype=torch.long)
-        for _ in range(self.max_iter):
-            if bool(done.all()):
-                break
-            sol = _Solution(t, gap, eta_min, rt, beta)
-            ok_kl = (sol.kl - target).abs() <= 0.5 * self.tol * self.eps
-            converged = converged | (ok_kl & ~done)
-            done = done | ok_kl
-            active = ~done
-            iters = iters + active.long()
-            too_big = sol.kl > target
-            lo = torch.where(active & too_big, t, lo)
-            hi = torch.where(active & ~too_big, t, hi)
-            safe_kl = sol.kl.clamp_min(torch.finfo(self.dtype).tiny)
-            f = torch.log(safe_kl) - log_target
-            df = sol.dkl_du / safe_kl
-            newton = t - f / torch.where(df < 0, df, -torch.ones_like(df))
-            good = (df < 0) & (newton > lo) & (newton < hi) & torch.isfinite(newton)
-            t = torch.where(active, torch.where(good, newton, 0.5 * (lo + hi)), t)
-        t = torch.where(converged, t, hi)
-
-        def assemble(u: Tensor) -> tuple[Tensor, Tensor, Tensor, _Solution]:
-            sol = _Solution(u, gap, eta_min, rt, beta)
-            mean_z = (vecs @ sol.mu.unsqueeze(-1)).squeeze(-1)
-            cov_z = vecs @ torch.diag_embed(sol.var) @ vecs.mT
-            lz, info = torch.linalg.cholesky_ex(0.5 * (cov_z + cov_z.mT))
-            lz = torch.where((info == 0)[:, None, None], lz, torch.eye(d, dtype=self.dtype))
-            new_mean = q_mean + (q_tril @ mean_z.unsqueeze(-1)).squeeze(-1)
-            new_tril = q_tril @ lz
-            feasible = (
-                (info == 0)
-                & torch.isfinite(new_mean).all(-1)
-                & torch.isfinite(new_tril).all((-2, -1))
-                & (gaussian_kl(new_mean, new_tril, q_mean, q_tril) <= self.eps + slack)
-                & (gaussian_entropy(q_tril) - gaussian_entropy(new_tril) <= self.beta + slack)
-            )
-            return new_mean, new_tril, feasible, sol
-
-        new_mean, new_tril, feasible, sol = assemble(t)
-        fallback = torch.zeros(b, dtype=torch.long)
-        if not bool(feasible.all()):
-            hi_mean, hi_tril, hi_ok, hi_sol = assemble(hi)
-            use_hi = ~feasible & hi_ok
-            keep_q = ~feasible & ~hi_ok
-            new_mean = torch.where(use_hi[:, None], hi_mean, new_mean)
-            new_tril = torch.where(use_hi[:, None, None], hi_tril, new_tril)
-            new_mean = torch.where(keep_q[:, None], q_mean, new_mean)
-            new_tril = torch.where(keep_q[:, None, None], q_tril, new_tril)
-            fallback = use_hi.long() + 2 * keep_q.long()
-            t = torch.where(use_hi, hi, t)
-            sol = _Solution(t, gap, eta_min, rt, beta)
+        w, w_feasible, iters = solve_more_dual(
+            rho, rt, self.eps, self._inner_beta(), self.tol, self.max_iter
+        )
+        new_mean, new_tril, sol, fallback = self._new_distribution(w, w_feasible, rho, vecs, rt)
         scale = y_scale.squeeze(-1)
         g, _, _ = more_dual(sol.eta, sol.omega, big_r, small_r, r0, self.eps, self.beta)
         info = {
@@ -348,3 +378,58 @@ class MORE(SearchDistribution):
             "concave": rho.amax(-1) < 0,
         }
         return new_mean, new_tril, info
+
+    def _inner_beta(self) -> float:
+        """The entropy bound the dual is solved for: beta less a rounding slack, so that the
+        Gaussian rebuilt in the original coordinates still satisfies beta."""
+        return max(self.beta - self._slack, 0.0)
+
+    @property
+    def _slack(self) -> float:
+        """Rounding allowance of the bounds: 100 ulp of 1."""
+        return 100.0 * torch.finfo(self.dtype).eps
+
+    def _new_distribution(
+        self, w: Tensor, w_feasible: Tensor, rho: Tensor, vecs: Tensor, rt: Tensor
+    ) -> tuple[Tensor, Tensor, _Solution, Tensor]:
+        """The new ``(mean, scale_tril)``, the dual solution they come from and the fallback
+        code: the solution at w where both bounds hold in the original coordinates, else at
+        the bracket's feasible end, else q."""
+        q_mean, q_tril = self._mean, self._scale_tril
+        sol = _Solution(w, rho, rt, self._inner_beta())
+        new_mean, new_tril, feasible = self._gaussian(sol, vecs)
+        fallback = torch.zeros(w.shape, dtype=torch.long)
+        if bool(feasible.all()):
+            return new_mean, new_tril, sol, fallback
+        safe = _Solution(w_feasible, rho, rt, self._inner_beta())
+        safe_mean, safe_tril, safe_ok = self._gaussian(safe, vecs)
+        use_safe = ~feasible & safe_ok
+        keep_q = ~feasible & ~safe_ok
+        new_mean = torch.where(use_safe[:, None], safe_mean, new_mean)
+        new_tril = torch.where(use_safe[:, None, None], safe_tril, new_tril)
+        new_mean = torch.where(keep_q[:, None], q_mean, new_mean)
+        new_tril = torch.where(keep_q[:, None, None], q_tril, new_tril)
+        fallback = use_safe.long() + 2 * keep_q.long()
+        sol = _Solution(torch.where(use_safe, w_feasible, w), rho, rt, self._inner_beta())
+        return new_mean, new_tril, sol, fallback
+
+    def _gaussian(self, sol: _Solution, vecs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``sol`` mapped back from q's whitened eigenbasis: ``(mean, scale_tril, feasible)``,
+        with ``feasible`` where it is finite and both bounds hold in the original coordinates."""
+        q_mean, q_tril = self._mean, self._scale_tril
+        d = q_mean.shape[-1]
+        slack = self._slack
+        mean_z = (vecs @ sol.mu.unsqueeze(-1)).squeeze(-1)
+        cov_z = vecs @ torch.diag_embed(sol.var) @ vecs.mT
+        lz, info = torch.linalg.cholesky_ex(0.5 * (cov_z + cov_z.mT))
+        lz = torch.where((info == 0)[:, None, None], lz, torch.eye(d, dtype=self.dtype))
+        new_mean = q_mean + (q_tril @ mean_z.unsqueeze(-1)).squeeze(-1)
+        new_tril = q_tril @ lz
+        feasible = (
+            (info == 0)
+            & torch.isfinite(new_mean).all(-1)
+            & torch.isfinite(new_tril).all((-2, -1))
+            & (gaussian_kl(new_mean, new_tril, q_mean, q_tril) <= self.eps + slack)
+            & (gaussian_entropy(q_tril) - gaussian_entropy(new_tril) <= self.beta + slack)
+        )
+        return new_mean, new_tril, feasible

@@ -16,17 +16,23 @@ g''(\eta) = \mathrm{Var}_{p_\eta}(f)/\eta^3,
 $$
 
 with u the uniform distribution on the samples (the empirical q). So $\eta^*$ makes the
-nonparametric KL $\sum_i p_i\log(Kp_i)$ equal to $\epsilon$; since that KL decreases
-monotonically in $\eta$, we solve $\log\mathrm{KL}(p_\eta\|u) = \log\epsilon$ by
-Newton's method in $t = \log\eta$ inside a bracket, falling back to bisection whenever a
-Newton step leaves it (batched, each element with its own bracket). The dual is solved on returns
-mapped to ``[-1, 0]`` ($(f - \max f)/(\max f - \min f)$; the weights only depend on
-$f/\eta$), and $\eta$ is reported in the units of the returns.
+nonparametric KL $\sum_i p_i\log(Kp_i)$ equal to $\epsilon$. Since $g'' \ge 0$, that KL
+decreases monotonically in $\eta$: $F(w) = \log\mathrm{KL}(p_\eta\|u) - \log\epsilon$
+is increasing in $w = -\log\eta$, and its root is found by safeguarded Newton steps inside a
+bracket, falling back to bisection whenever a Newton step leaves it, with the root finder that
+the projection layers use
+(``projection_layers._numerics.bracketed_newton``; batched, each element with
+its own bracket). The dual is solved on standardized returns (the weights only depend on
+$f/\eta$ up to a shift), and $\eta$ is reported in the units of the returns.
 
 The next search distribution is the weighted maximum-likelihood Gaussian
 $\mu = \sum_i p_i\theta_i$, $\Sigma = \sum_i p_i(\theta_i-\mu)(\theta_i-\mu)^T$.
 This step is where REPS leaves the KL ball: the Gaussian KL(pi||q) is recorded in the
 diagnostics (``kl``) and is deliberately neither clipped nor corrected.
+
+References: J. Peters, K. Mülling, Y. Altün, "Relative Entropy Policy Search", AAAI 2010;
+M. P. Deisenroth, G. Neumann, J. Peters, "A Survey on Policy Search for Robotics", Foundations
+and Trends in Robotics 2(1-2), 2013, Sec. 2.4.3 (the episode-based dual above).
 """
 
 from __future__ import annotations
@@ -36,7 +42,8 @@ import math
 import torch
 from torch import Tensor
 
-from rl.search.base import SearchDistribution
+from projection_layers._numerics import bracketed_newton
+from rl.search.base import SearchDistribution, count_steps, standardize
 
 _LOG_ETA_MIN = math.log(1e-8)
 _LOG_ETA_MAX = math.log(1e6)
@@ -46,14 +53,19 @@ _COND_REG = 1e-10
 def reps_weights(returns: Tensor, eta: Tensor) -> Tensor:
     r"""Sample weights $p_i = \mathrm{softmax}(f/\eta)_i$.
 
+    Formed from the standardized returns, $p = \mathrm{softmax}(y/(\eta/s_f))$ (`standardize`;
+    the softmax is shift invariant), so that $f/\eta$ is never formed: finite and exact to
+    rounding for any finite returns.
+
     Args:
         returns: ``[B, K]``.
-        eta: temperatures ``[B]`` (> 0).
+        eta: temperatures ``[B]`` (> 0), in the units of the returns.
 
     Returns:
         ``[B, K]``, each row summing to one.
     """
-    return torch.softmax(returns / eta.unsqueeze(-1), dim=-1)
+    y, _, scale = standardize(returns)
+    return torch.softmax(y * (scale.squeeze(-1) / eta).unsqueeze(-1), dim=-1)
 
 
 def sample_kl(weights: Tensor) -> Tensor:
@@ -80,11 +92,19 @@ def solve_reps_dual(
 ) -> tuple[Tensor, Tensor]:
     r"""Find $\eta^*$ with $\mathrm{KL}(p_\eta\|u) = \epsilon$ (the dual's minimizer).
 
-    Safeguarded Newton on $\phi(t) = \log\mathrm{KL}(p_{e^t}\|u) - \log\epsilon$, with
-    $\phi'(t) = -\mathrm{Var}_{p}(f/\eta)/\mathrm{KL}$. Where even the smallest temperature
-    of the bracket gives a KL below $\epsilon$ (e.g. all returns equal, or the largest
-    return shared by many samples), the bound cannot be active and that smallest temperature is
-    returned.
+    The solve runs on standardized returns $y$ (`standardize`; the weights depend on
+    $f/\eta$ only up to a shift, so $\eta_y = \eta/s_f$), in $w = -\log\eta_y$, where
+    $F(w) = \log\mathrm{KL}(p\|u) - \log\epsilon$ is increasing:
+    $F'(w) = \mathrm{Var}_p(a)/\mathrm{KL}$ with $a = y e^w$ (from
+    $g''(\eta) = -\partial_\eta\mathrm{KL} = \mathrm{Var}_p(f)/\eta^3$). In these
+    variables F is nearly linear at both ends of the bracket (KL $\approx \mathrm{Var}_u(y)
+    e^{2w}/2$ at high temperature; the slope vanishes only as KL saturates at
+    $\log(K/\#\arg\max)$), and the root is found by
+    ``projection_layers._numerics.bracketed_newton`` in
+    $\eta_y \in [10^{-8}, 10^6]$, started from the small-step approximation
+    $\eta_y = 1/\sqrt{2\epsilon}$. Where even the smallest temperature of the bracket gives
+    a KL below $\epsilon$ (e.g. all returns equal, or the largest return shared by many
+    samples), the bound cannot be active and that smallest temperature is returned.
 
     Args:
         returns: ``[B, K]``.
@@ -95,46 +115,28 @@ def solve_reps_dual(
     Returns:
         ``(eta [B], iterations [B])``; eta is in the units of the returns.
     """
-    top = returns.amax(-1, keepdim=True)
-    spread = top - returns.amin(-1, keepdim=True)
-    scale = torch.where(spread > 0, spread, torch.ones_like(spread))
-    y = (returns - top) / scale
+    y, _, scale = standardize(returns)
     b = returns.shape[0]
     log_eps = math.log(eps)
+    lo = torch.full((b,), -_LOG_ETA_MAX, dtype=y.dtype)
+    hi = torch.full((b,), -_LOG_ETA_MIN, dtype=y.dtype)
 
-    def phi(t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        a = y / t.exp().unsqueeze(-1)
-        logp = torch.log_softmax(a, dim=-1)
-        p = logp.exp()
-        kl = (p * (logp + math.log(y.shape[-1]))).sum(-1).clamp_min(0.0)
-        mean_a = (p * a).sum(-1, keepdim=True)
-        var = (p * (a - mean_a).square()).sum(-1)
-        safe_kl = kl.clamp_min(torch.finfo(kl.dtype).tiny)
-        return torch.log(safe_kl) - log_eps, -var / safe_kl, kl
+    def fn(w: Tensor) -> tuple[Tensor, Tensor]:
+        a = y * w.exp().unsqueeze(-1)
+        weights = torch.softmax(a, dim=-1)
+        kl = sample_kl(weights).clamp_min(torch.finfo(y.dtype).tiny)
+        mean_a = (weights * a).sum(-1, keepdim=True)
+        var = (weights * (a - mean_a).square()).sum(-1)
+        return torch.log(kl) - log_eps, var / kl
 
-    lo = torch.full((b,), _LOG_ETA_MIN, dtype=y.dtype)
-    hi = torch.full((b,), _LOG_ETA_MAX, dtype=y.dtype)
-    _, _, kl_lo = phi(lo)
-    done = kl_lo <= eps
-    # Start from the small-step approximation KL ~ Var_u(y) / (2 eta^2).
-    guess = torch.log(y.std(-1, correction=0).clamp_min(1e-12) / math.sqrt(2 * eps))
-    t = torch.where(done, lo, guess.clamp(lo + 1e-3, hi - 1e-3))
-    iters = torch.zeros(b, dtype=torch.long)
-    for _ in range(max_iter):
-        if bool(done.all()):
-            break
-        f, df, kl = phi(t)
-        converged = (kl - eps).abs() <= tol * eps
-        done = done | converged
-        active = ~done
-        iters = iters + active.long()
-        lo = torch.where(active & (f > 0), t, lo)
-        hi = torch.where(active & (f < 0), t, hi)
-        newton = t - f / torch.where(df < 0, df, -torch.ones_like(df))
-        ok = (df < 0) & (newton > lo) & (newton < hi)
-        step = torch.where(ok, newton, 0.5 * (lo + hi))
-        t = torch.where(active, step, t)
-    return t.exp() * scale.squeeze(-1), iters
+    inactive = fn(hi)[0] <= 0
+    start = torch.full_like(lo, 0.5 * math.log(2.0 * eps)).clamp(lo + 1e-3, hi - 1e-3)
+    # |log(KL / eps)| <= log1p(tol) implies |KL - eps| <= tol * eps
+    accept = torch.where(inactive, math.inf, math.log1p(tol))
+    counted, iterations = count_steps(fn, accept, inactive)
+    w = bracketed_newton(counted, lo, hi, max_iter, tol=accept, start=start)
+    w = torch.where(inactive, hi, w)
+    return (-w).exp() * scale.squeeze(-1), iterations
 
 
 class REPS(SearchDistribution):
