@@ -65,7 +65,12 @@ def reps_weights(returns: Tensor, eta: Tensor) -> Tensor:
         ``[B, K]``, each row summing to one.
     """
     y, _, scale = standardize(returns)
-    return torch.softmax(y * (scale.squeeze(-1) / eta).unsqueeze(-1), dim=-1)
+    return _weights(y, eta / scale.squeeze(-1))
+
+
+def _weights(y: Tensor, eta: Tensor) -> Tensor:
+    """``softmax(y / eta)`` over the samples: ``y [B, K]``, ``eta [B]``."""
+    return torch.softmax(y / eta.unsqueeze(-1), dim=-1)
 
 
 def sample_kl(weights: Tensor) -> Tensor:
@@ -116,14 +121,20 @@ def solve_reps_dual(
         ``(eta [B], iterations [B])``; eta is in the units of the returns.
     """
     y, _, scale = standardize(returns)
-    b = returns.shape[0]
+    eta, iterations = _solve_standardized(y, eps, max_iter, tol)
+    return eta * scale.squeeze(-1), iterations
+
+
+def _solve_standardized(y: Tensor, eps: float, max_iter: int, tol: float) -> tuple[Tensor, Tensor]:
+    """`solve_reps_dual` on standardized returns ``y``: ``(eta [B] in y's units, iterations)``."""
+    b = y.shape[0]
     log_eps = math.log(eps)
     lo = torch.full((b,), -_LOG_ETA_MAX, dtype=y.dtype)
     hi = torch.full((b,), -_LOG_ETA_MIN, dtype=y.dtype)
 
     def fn(w: Tensor) -> tuple[Tensor, Tensor]:
         a = y * w.exp().unsqueeze(-1)
-        weights = torch.softmax(a, dim=-1)
+        weights = _weights(y, (-w).exp())
         kl = sample_kl(weights).clamp_min(torch.finfo(y.dtype).tiny)
         mean_a = (weights * a).sum(-1, keepdim=True)
         var = (weights * (a - mean_a).square()).sum(-1)
@@ -136,7 +147,7 @@ def solve_reps_dual(
     counted, iterations = count_steps(fn, accept, inactive)
     w = bracketed_newton(counted, lo, hi, max_iter, tol=accept, start=start)
     w = torch.where(inactive, hi, w)
-    return (-w).exp() * scale.squeeze(-1), iterations
+    return (-w).exp(), iterations
 
 
 class REPS(SearchDistribution):
@@ -209,10 +220,27 @@ class REPS(SearchDistribution):
         self.tol = float(tol)
 
     def _update(self, theta: Tensor, returns: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
-        eta, iters = solve_reps_dual(returns, self.eps, self.max_iter, self.tol)
-        w = reps_weights(returns, eta)
+        y, y_mean, y_scale = standardize(returns)
+        eta, iters = _solve_standardized(y, self.eps, self.max_iter, self.tol)
+        w = _weights(y, eta)
+        mean, new_tril, iso = self._weighted_fit(theta, w)
+        scale = y_scale.squeeze(-1)
+        info = {
+            "eta": eta * scale,
+            # g is affine in the returns: f = mean + s * y gives g_f(s eta) = mean + s g_y(eta)
+            "dual": y_mean.squeeze(-1) + scale * reps_dual(y, eta, self.eps),
+            "iterations": iters,
+            "sample_kl": sample_kl(w),
+            "ess": 1.0 / w.square().sum(-1),
+            "cov_iso": iso,
+            "weights": w,
+        }
+        return mean, new_tril, info
+
+    def _weighted_fit(self, theta: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The guarded weighted maximum-likelihood Gaussian of the class docstring:
+        ``(mean [B, d], scale_tril [B, d, d], isotropic term [B])``."""
         q_tril = self._scale_tril
-        d = self.dim
         mean = (w.unsqueeze(-1) * theta).sum(-2)
         diff = theta - mean.unsqueeze(-2)
         scatter = (w.unsqueeze(-1) * diff).mT @ diff
@@ -223,7 +251,7 @@ class REPS(SearchDistribution):
         cov = 0.5 * (cov + cov.mT)
         resolution = torch.finfo(self.dtype).eps * mean.abs().amax(-1).clamp_min(1.0)
         iso = _COND_REG * torch.diagonal(cov, dim1=-2, dim2=-1).mean(-1) + resolution.square()
-        eye = torch.eye(d, dtype=self.dtype)
+        eye = torch.eye(self.dim, dtype=self.dtype)
         new_tril, info = torch.linalg.cholesky_ex(cov + iso[:, None, None] * eye)
         for _ in range(12):
             bad = info != 0
@@ -233,13 +261,4 @@ class REPS(SearchDistribution):
             new_tril, info = torch.linalg.cholesky_ex(cov + iso[:, None, None] * eye)
         if bool((info != 0).any()):
             raise RuntimeError("REPS: weighted covariance not positive definite after jitter")
-        info_out = {
-            "eta": eta,
-            "dual": reps_dual(returns, eta, self.eps),
-            "iterations": iters,
-            "sample_kl": sample_kl(w),
-            "ess": 1.0 / w.square().sum(-1),
-            "cov_iso": iso,
-            "weights": w,
-        }
-        return mean, new_tril, info_out
+        return mean, new_tril, iso
