@@ -67,7 +67,9 @@ class ProjectionPS(SearchDistribution):
             $f \to (f - \bar f)/s_f$ (a baseline and a scale, which make ``lr`` independent
             of the scale of f; the constant baseline changes Eq. (4) by
             $\bar f\cdot\frac1K\sum_i\pi_i/q_i$, whose expectation under q does not depend
-            on pi). If False, Eq. (4) is used with the raw returns.
+            on pi); the standardization is exact for returns of any finite scale. If False,
+            Eq. (4) is used with the raw returns: the step then depends on their scale, and
+            returns beyond about ``1e150`` overflow the squared gradients of Adam (no update).
         keep_best: if True (default), the update returns the iterate with the highest objective
             among all visited ones (all of them satisfy both bounds); else the last one.
         exact: use the exact-boundary projection (``GaussianEntropyKLProjection(exact=True)``,
