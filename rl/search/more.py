@@ -224,11 +224,11 @@ class _Solution:
     """MORE's Gaussian (eigenbasis of R, whitened coordinates) at ``eta = eta_min + exp(-w)``,
     with ``omega = omega*(eta)``; ``dkl_dw`` is the derivative of its KL along w."""
 
-    def __init__(self, w: Tensor, rho: Tensor, rt: Tensor, beta: float) -> None:
+    def __init__(self, w: Tensor, bounds: tuple[Tensor, Tensor], rt: Tensor, beta: float) -> None:
         d = rt.shape[-1]
-        eta_min = _eta_min(rho)
+        eta_min, gap = bounds
         e = (-w).exp()
-        a = (eta_min.unsqueeze(-1) - 2.0 * rho) + e.unsqueeze(-1)
+        a = gap + e.unsqueeze(-1)
         log_a = torch.log(a)
         self.eta = eta_min + e
         log_s_min = (log_a.sum(-1) - 2.0 * beta) / d
@@ -248,9 +248,11 @@ class _Solution:
         self.dkl_dw = -dkl_deta * e
 
 
-def _eta_min(rho: Tensor) -> Tensor:
-    """The smallest admissible eta, ``max(0, 2 max(rho))``, ``[B]``."""
-    return (2.0 * rho.amax(-1)).clamp_min(0.0)
+def _eta_bounds(rho: Tensor) -> tuple[Tensor, Tensor]:
+    """``(eta_min [B], eta_min - 2 rho [B, d])``: the smallest admissible eta,
+    ``max(0, 2 max(rho))``, and the eigenvalues of ``eta_min I - 2R``."""
+    eta_min = (2.0 * rho.amax(-1)).clamp_min(0.0)
+    return eta_min, eta_min.unsqueeze(-1) - 2.0 * rho
 
 
 def solve_more_dual(
@@ -283,9 +285,10 @@ def solve_more_dual(
     hi = -torch.log(1e-10 * size)
     target = eps * (1.0 - tol)
     log_target = math.log(target)
+    bounds = _eta_bounds(rho)
 
     def fn(w: Tensor) -> tuple[Tensor, Tensor]:
-        sol = _Solution(w, rho, rt, beta)
+        sol = _Solution(w, bounds, rt, beta)
         kl = sol.kl.clamp_min(torch.finfo(w.dtype).tiny)
         return torch.log(kl) - log_target, sol.dkl_dw / kl
 
@@ -294,10 +297,12 @@ def solve_more_dual(
     accept = math.log1p(0.5 * tol / (1.0 - tol))
     accept_t = torch.where(inactive, math.inf, accept)
     counted, iterations = count_steps(fn, accept_t, inactive)
-    v, feasible, _ = bracketed_newton(
+    w, feasible, converged = bracketed_newton(
         counted, lo, hi, max_iter, feasible_end=True, tol=accept_t, start=0.5 * (lo + hi)
     )
-    w = torch.where(fn(v)[0].abs() <= accept, v, feasible)
+    # after an early stop w is the converged point; else it is checked once more
+    if not bool(converged.all()):
+        w = torch.where(fn(w)[0].abs() <= accept, w, feasible)
     return torch.where(inactive, hi, w), torch.where(inactive, hi, feasible), iterations
 
 
@@ -396,12 +401,13 @@ class MORE(SearchDistribution):
         code: the solution at w where both bounds hold in the original coordinates, else at
         the bracket's feasible end, else q."""
         q_mean, q_tril = self._mean, self._scale_tril
-        sol = _Solution(w, rho, rt, self._inner_beta())
+        bounds = _eta_bounds(rho)
+        sol = _Solution(w, bounds, rt, self._inner_beta())
         new_mean, new_tril, feasible = self._gaussian(sol, vecs)
         fallback = torch.zeros(w.shape, dtype=torch.long)
         if bool(feasible.all()):
             return new_mean, new_tril, sol, fallback
-        safe = _Solution(w_feasible, rho, rt, self._inner_beta())
+        safe = _Solution(w_feasible, bounds, rt, self._inner_beta())
         safe_mean, safe_tril, safe_ok = self._gaussian(safe, vecs)
         use_safe = ~feasible & safe_ok
         keep_q = ~feasible & ~safe_ok
@@ -410,7 +416,7 @@ class MORE(SearchDistribution):
         new_mean = torch.where(keep_q[:, None], q_mean, new_mean)
         new_tril = torch.where(keep_q[:, None, None], q_tril, new_tril)
         fallback = use_safe.long() + 2 * keep_q.long()
-        sol = _Solution(torch.where(use_safe, w_feasible, w), rho, rt, self._inner_beta())
+        sol = _Solution(torch.where(use_safe, w_feasible, w), bounds, rt, self._inner_beta())
         return new_mean, new_tril, sol, fallback
 
     def _gaussian(self, sol: _Solution, vecs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
