@@ -31,7 +31,7 @@ class _BoundMixin(nn.Module):
     @property
     def min_entropy(self) -> float | Tensor:
         """The bound in force: a float for a scalar bound, else the tensor."""
-        b = self._buffers["_min_entropy"]  # a policy reads it per step: no Module.__getattr__
+        b = self._min_entropy
         return b.item() if b.dim() == 0 else b
 
     @min_entropy.setter

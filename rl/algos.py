@@ -9,7 +9,8 @@ the projected versions of SB3's three policies
 [`ProjectedMultiInputActorCriticPolicy`][rl.policies.ProjectedMultiInputActorCriticPolicy]), and
 any other ``ActorCriticPolicy`` subclass passed as ``policy`` is made projected by
 [`projected_policy_class()`][rl.policies.projected_policy_class] when the model is built
-(``model.policy_class`` stays the class given). Every distribution of the policy satisfies
+(``model.policy_class`` is then that projected subclass, so that a saved model loads into plain
+``PPO``/``TRPO`` as well). Every distribution of the policy satisfies
 $\mathcal H(\pi(\cdot|s)) \ge \beta$ in every state (Eq. 7), for ``Box`` (also with gSDE),
 ``Discrete``, ``MultiDiscrete`` and ``MultiBinary`` actions.
 
@@ -28,18 +29,22 @@ Example:
 The schedule ([`LinearEntropySchedule`][rl.callbacks.LinearEntropySchedule]) and the history are
 attributes of the model, pickled by ``save``; the bound itself is a buffer of the policy, so
 ``load`` restores both and ``learn(..., reset_num_timesteps=False)`` continues from the bound in
-force.
+force. ``load`` also reads a zip saved by plain ``PPO``/``TRPO`` (to fine-tune a pretrained model
+with the bound): its weights load as they are and the schedule is the default one, its start
+resolved by the first ``learn`` from the loaded policy (or given: ``load(path,
+entropy_start=...)``).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, ClassVar
 
 from gymnasium import spaces
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.policies import BasePolicy
 
 from rl.callbacks import EntropyScheduleCallback, LinearEntropySchedule
@@ -62,16 +67,24 @@ _ALIASES: dict[str, type[BasePolicy]] = {
 }
 
 
-def _chain_callbacks(schedule_cb: BaseCallback, callback: Any) -> BaseCallback:
-    if callback is None:  # alone: a CallbackList costs one more call layer per environment step
-        return schedule_cb
+def _with_schedule(schedule_cb: BaseCallback, callback: Any) -> list[BaseCallback]:
+    """The callbacks of a ``learn`` call: the schedule first, then the user's, as a list that SB3's
+    ``learn`` turns into a ``CallbackList`` (a bare callable is wrapped as SB3 wraps it)."""
+    if callback is None:
+        return [schedule_cb]
     if isinstance(callback, list):
-        others = [c if isinstance(c, BaseCallback) else ConvertCallback(c) for c in callback]
-    elif isinstance(callback, BaseCallback):
-        others = [callback]
-    else:
-        others = [ConvertCallback(callback)]
-    return CallbackList([schedule_cb, *others])
+        return [schedule_cb, *callback]
+    if not isinstance(callback, BaseCallback):
+        callback = ConvertCallback(callback)
+    return [schedule_cb, callback]
+
+
+def _keep_bound_when_absent(
+    module: Any, state_dict: dict[str, Any], prefix: str, *args: Any
+) -> None:
+    # a state dict saved by plain PPO/TRPO has no bound: keep the one in force (load_state_dict
+    # pre-hook of the policy's projection layer)
+    state_dict.setdefault(prefix + "_min_entropy", module._min_entropy.detach().clone())
 
 
 class _EntropyScheduleMixin:
@@ -98,6 +111,10 @@ class _EntropyScheduleMixin:
         **kwargs: Any,
     ) -> None:
         self._init_schedule_args(entropy_start, entropy_end, entropy_end_iteration)
+        # SB3's load builds the model without its setup, then sets the saved attributes
+        self._loading = not kwargs.get("_init_setup_model", True)
+        self._iteration: int | None = None  # policy iteration of the learn call running
+        self._log_interval: int | None = None
         super().__init__(policy, env, *args, **kwargs)  # type: ignore[call-arg]
 
     def _init_schedule_args(
@@ -139,22 +156,21 @@ class _EntropyScheduleMixin:
             )
 
     def _setup_model(self) -> None:
-        # the policy is built from the projected version of the class given, which stays
-        # policy_class (as SB3 keeps it, and as save pickles it)
-        policy_class = self.policy_class
-        self.policy_class = projected_policy_class(policy_class)
-        try:
-            super()._setup_model()  # type: ignore[misc]
-        finally:
-            self.policy_class = policy_class
+        # SB3's _setup_model builds self.policy_class, set by the constructor or, in load, from
+        # the zip (a plain PPO's class there): the one place to make it the projected class
+        self.policy_class = projected_policy_class(self.policy_class)
+        super()._setup_model()  # type: ignore[misc]
         policy = self.policy
         assert isinstance(policy, ProjectedPolicyMixin)
-        if self.entropy_schedule is None:
+        policy.action_projection.register_load_state_dict_pre_hook(_keep_bound_when_absent)
+        if self.entropy_schedule is None:  # built here, or loaded from a plain PPO/TRPO zip
             end = self.entropy_end
             if end is None:
                 end = default_entropy_end(self.action_space, getattr(policy, "log_std_init", 0.0))
             start = self.entropy_start
-            if start is None:  # gSDE: None, resolved from the first observations by learn
+            # None: resolved by the first learn, from the first observations (gSDE) or, for a
+            # loaded model, from the policy whose weights load sets after this
+            if start is None and not self._loading:
                 start = policy.initial_entropy_bound()
             if start is not None:
                 self._check_bound("entropy_start", start)
@@ -165,24 +181,54 @@ class _EntropyScheduleMixin:
         schedule = self.entropy_schedule
         if schedule.last_value is None and schedule.start is not None:
             policy.min_entropy = schedule.start
+        self._loading = False
+        self._warn_mlp_on_gpu()
 
-    def _maybe_recommend_cpu(self, mlp_class_name: str = "ActorCriticPolicy") -> None:
-        # SB3 warns for its MlpPolicy on a GPU, recognised by the class name
-        if (
-            self.policy_class is ProjectedActorCriticPolicy
-            and mlp_class_name == "ActorCriticPolicy"
+    def _warn_mlp_on_gpu(self) -> None:
+        # SB3's own warning recognises its MlpPolicy by the class name, which the projected
+        # class does not have
+        if self.device.type != "cpu" and (  # type: ignore[attr-defined]
+            projected_policy_class(self.policy_class) is ProjectedActorCriticPolicy
         ):
-            mlp_class_name = ProjectedActorCriticPolicy.__name__
-        super()._maybe_recommend_cpu(mlp_class_name)  # type: ignore[misc]
+            warnings.warn(
+                f"You are trying to run {type(self).__name__} on the GPU, but it is primarily "
+                "intended to run on the CPU when not using a CNN policy (you are using an "
+                "MlpPolicy). You can pass `device='cpu'` to force using the CPU.",
+                UserWarning,
+                stacklevel=3,
+            )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_entropy_callback"]  # type: ignore[misc]
+        transient = ["_entropy_callback", "_loading", "_iteration", "_log_interval"]
+        return [*super()._excluded_save_params(), *transient]  # type: ignore[misc]
 
-    def _schedule_callback(self, callback: Any) -> BaseCallback:
+    def _learn_with_schedule(
+        self, learn: Any, total_timesteps: int, callback: Any, log_interval: int | None, **kw: Any
+    ) -> Any:
+        """The base class's ``learn`` with the entropy schedule callback in front of ``callback``;
+        each iteration's log is written after its update (see `train`)."""
         assert self.entropy_schedule is not None
         cb = EntropyScheduleCallback(self.entropy_schedule, history=self.entropy_history)
         self._entropy_callback = cb
-        return _chain_callbacks(cb, callback)
+        self._iteration, self._log_interval = 0, log_interval
+        try:
+            return learn(
+                total_timesteps, callback=_with_schedule(cb, callback), log_interval=None, **kw
+            )
+        finally:
+            self._iteration = self._log_interval = None
+
+    def train(self) -> None:
+        """The base class's update, then the iteration's log: SB3 writes it between the rollout
+        and the update; here it follows the update, so that it holds the KL between the policy
+        before and after it (``policy/kl_old_new``) and the update's own ``train/*`` values."""
+        super().train()  # type: ignore[misc]
+        if self._iteration is None:  # outside learn
+            return
+        self._iteration += 1
+        self._entropy_callback.end_update()
+        if self._log_interval is not None and self._iteration % self._log_interval == 0:
+            self.dump_logs(self._iteration)  # type: ignore[attr-defined]
 
 
 class PPOInq(_EntropyScheduleMixin, PPO):
@@ -222,7 +268,9 @@ class PPOInq(_EntropyScheduleMixin, PPO):
         ValueError: for an unsupported action space, ``squash_output=True``, a policy that is
             not an ``ActorCriticPolicy`` (or lacks what
             [`ProjectedPolicyMixin`][rl.policies.ProjectedPolicyMixin] needs), or bounds out of
-            range (at most the largest entropy of the action space).
+            range: at most [`max_bound()`][rl.distributions.max_bound] of the action space, its
+            largest entropy for the finite spaces and, for ``Box``, the largest entropy of a
+            float32 Gaussian whose variance stays finite (43.48 per dimension).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = dict(_ALIASES)
@@ -237,10 +285,11 @@ class PPOInq(_EntropyScheduleMixin, PPO):
         progress_bar: bool = False,
     ) -> PPOInq:
         """SB3's ``learn`` with the entropy schedule callback in front of ``callback``."""
-        return super().learn(
+        return self._learn_with_schedule(
+            super().learn,
             total_timesteps,
-            callback=self._schedule_callback(callback),
-            log_interval=log_interval,
+            callback,
+            log_interval,
             tb_log_name=tb_log_name,
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
@@ -277,10 +326,11 @@ class TRPOInq(_EntropyScheduleMixin, TRPO):
         progress_bar: bool = False,
     ) -> TRPOInq:
         """sb3-contrib's ``learn`` with the entropy schedule callback in front of ``callback``."""
-        return super().learn(
+        return self._learn_with_schedule(
+            super().learn,
             total_timesteps,
-            callback=self._schedule_callback(callback),
-            log_interval=log_interval,
+            callback,
+            log_interval,
             tb_log_name=tb_log_name,
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,

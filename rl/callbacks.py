@@ -1,45 +1,50 @@
 r"""The per-iteration entropy-bound schedule and the entropy metrics, as SB3 callbacks.
 
-Two pieces:
+**The schedule.** `LinearEntropySchedule`: $\beta$ falls linearly once per policy iteration
+from ``start`` to ``end`` (Sec. 7: "a $\beta$ decreasing linearly every iteration"). With $K$
+iterations to the end (those of the ``learn`` call, or ``end_iteration``), iteration $k$ uses
 
-* `LinearEntropySchedule`: $\beta$ falls linearly once per policy iteration from ``start`` to
-  ``end`` (Sec. 7: "a $\beta$ decreasing linearly every iteration"). With $K$ iterations to the
-  end (those of the ``learn`` call, or ``end_iteration``), iteration $k$ uses
+$$
+\beta_k = \beta_{start} + (\beta_{end} - \beta_{start})\,\min\Big(\frac{k}{K - 1}, 1\Big)
+$$
 
-  $$
-  \beta_k = \beta_{start} + (\beta_{end} - \beta_{start})\,\min\Big(\frac{k}{K - 1}, 1\Big)
-  $$
+($\beta_0 = \beta_{start}$, $\beta_{K-1} = \beta_{end}$, constant afterwards; one iteration
+uses $\beta_{start}$). A continued ``learn(..., reset_num_timesteps=False)`` never jumps:
+without ``end_iteration`` it starts from the bound in force, $\beta_{last}$, and falls
+linearly to $\beta_{end}$ over its own $K'$ iterations,
+$\beta_{k_0 + j} = \beta_{last} + (\beta_{end} - \beta_{last})\,\frac{j+1}{K'}$; with
+``end_iteration`` it continues the same line. ``learn`` with ``reset_num_timesteps=True``
+restarts the schedule from $\beta_{start}$.
 
-  ($\beta_0 = \beta_{start}$, $\beta_{K-1} = \beta_{end}$, constant afterwards; one iteration
-  uses $\beta_{start}$). A continued ``learn(..., reset_num_timesteps=False)`` never jumps:
-  without ``end_iteration`` it starts from the bound in force, $\beta_{last}$, and falls
-  linearly to $\beta_{end}$ over its own $K'$ iterations,
-  $\beta_{k_0 + j} = \beta_{last} + (\beta_{end} - \beta_{last})\,\frac{j+1}{K'}$; with
-  ``end_iteration`` it continues the same line. ``learn`` with ``reset_num_timesteps=True``
-  restarts the schedule from $\beta_{start}$.
-* `EntropyMetricsCallback` logs, once per iteration, through SB3's logger (hence to
-  ``tensorboard_log``) and into `history`:
+**The metrics.** `EntropyMetricsCallback` logs, once per iteration, through SB3's logger (hence
+to ``tensorboard_log``) and into `history`:
 
-  | tag | meaning |
-  |---|---|
-  | ``policy/min_entropy`` | the bound $\beta$ in force for the rollout (projected policies) |
-  | ``policy/entropy``, ``policy/entropy_min`` | mean and minimum entropy of the policy |
-  | ``policy/entropy_unprojected``, ``..._min`` | the same before the projection |
-  | ``policy/active_fraction`` | share of the rollout's states where the projection is active |
-  | ``policy/logit_spread`` | soft-max: mean of the largest minus the smallest logit |
-  | ``policy/mixture_weight`` | the mixture's $\alpha$, mean over the states where it acts |
-  | ``policy/inverse_temperature`` | the tempered projection's $s$, likewise |
-  | ``policy/kl_old_new`` | mean $\mathrm{KL}(\pi_{old}\|\pi_{new})$ of the last update (1) |
+| tag | meaning |
+|---|---|
+| ``policy/min_entropy`` | the bound $\beta$ in force for the rollout (projected policies) |
+| ``policy/entropy``, ``policy/entropy_min`` | mean and minimum entropy of the policy |
+| ``policy/entropy_unprojected`` | mean entropy before the projection |
+| ``policy/entropy_unprojected_min`` | minimum entropy before the projection |
+| ``policy/active_fraction`` | share of the rollout's states where the projection is active |
+| ``policy/logit_spread`` | ``Discrete``: mean of the largest minus the smallest unprojected logit |
+| ``policy/mixture_weight`` | the mixture's $\alpha$, mean over the states where it acts |
+| ``policy/inverse_temperature`` | the tempered projection's $s$, likewise |
+| ``policy/kl_old_new`` | mean $\mathrm{KL}(\pi_{old}\|\pi_{new})$ of the iteration's update (1) |
 
-  (1) The mean of SB3's ``kl_divergence``, the quantity TRPO bounds by ``target_kl``: per
-  state and action dimension for Gaussians and Bernoulli bits, per state (summed over the factors)
-  for ``MultiDiscrete``.
+(1) Between the policy before and after the update trained on the iteration's rollout, on
+that rollout's states; the mean of SB3's ``kl_divergence``, the quantity TRPO bounds by
+``target_kl``: per state and action dimension for Gaussians and Bernoulli bits, per state
+(summed over the factors) for ``MultiDiscrete``.
 
-  Everything is computed on the states of the rollout (for ``kl_old_new``: the rollout the update
-  was trained on), the same way for PPO and TRPO.
+Everything else is computed on the states of the rollout, the same way for PPO and TRPO.
 
-  SB3 dumps its logs after the rollout and before ``train``, so, like SB3's own ``train/*``
-  values, ``policy/kl_old_new`` at iteration k describes the update made after rollout k-1.
+[`PPOInq`][rl.algos.PPOInq] and [`TRPOInq`][rl.algos.TRPOInq] write an iteration's log after
+its update (SB3 writes it between rollout and update), so a ``learn`` of N iterations logs N
+points, each at the step where its rollout ended, with the KL of its own update and that
+update's ``train/*`` values. With another algorithm the callback learns of an update only when
+the next rollout starts: ``kl_old_new`` then goes into `history` at once and to the logger
+with SB3's next write, like SB3's own ``train/*`` values (the last update's into `history`
+only).
 
 `EntropyScheduleCallback` (a metrics callback that also sets the bound) changes $\beta$ in
 ``_on_rollout_start``, never at the end of a rollout: rollout and update must see the same
@@ -206,12 +211,13 @@ def _projection_diagnostics(stats: dict[str, th.Tensor], active: th.Tensor | Non
 class EntropyMetricsCallback(BaseCallback):
     """Per-iteration entropy metrics for any SB3 on-policy actor-critic (see module docstring).
 
-    Works with plain ``PPO``/``TRPO`` policies too (then only ``entropy``, ``kl_old_new`` and the
-    returns are filled). Each entry of `history` is a dict with ``iteration``,
-    ``timesteps``, ``min_entropy``, ``entropy``, ``entropy_min``, ``entropy_unprojected``,
-    ``active_fraction``, ``return_mean`` (mean return of the episodes that ended during the
-    rollout, ``None`` if none did), ``n_episodes`` and ``kl_old_new`` (of the update that followed
-    the rollout; ``None`` until computed); missing values are ``None``.
+    Works with plain ``PPO``/``TRPO`` policies too (then only the entropies, ``logit_spread``,
+    ``kl_old_new`` and the returns are filled). Each entry of `history` is a dict with
+    ``iteration``, ``timesteps`` (at the end of the rollout), the logged metrics of the module
+    docstring by their names without ``policy/`` (``logit_spread``, ``mixture_weight`` and
+    ``inverse_temperature`` only where they apply; ``kl_old_new`` is ``None`` until the update
+    is made), ``return_mean`` (mean return of the episodes that ended during the rollout,
+    ``None`` if none did) and ``n_episodes``; missing values are ``None``.
 
     Args:
         history: list to append to (e.g. one owned by the algorithm); a new one if ``None``.
@@ -231,8 +237,14 @@ class EntropyMetricsCallback(BaseCallback):
                 self._returns.append(float(info["episode"]["r"]))
         return True
 
-    def _finish_kl(self) -> None:
-        """KL(old || new) of the update since the last rollout, on that rollout's states."""
+    def end_update(self) -> None:
+        r"""Compute $\mathrm{KL}(\pi_{old}\|\pi_{new})$ of the update made since the last rollout,
+        on that rollout's states, into the history and SB3's logger; nothing if it is done.
+
+        [`PPOInq`][rl.algos.PPOInq] and [`TRPOInq`][rl.algos.TRPOInq] call it right after each
+        update; with other algorithms the callback calls it when the next rollout starts or
+        training ends.
+        """
         if self._old_dist is None:
             return
         with th.no_grad():
@@ -244,7 +256,7 @@ class EntropyMetricsCallback(BaseCallback):
         self._old_obs, self._old_dist = None, None
 
     def _on_rollout_start(self) -> None:
-        self._finish_kl()
+        self.end_update()
         self._returns = []
 
     def _on_rollout_end(self) -> None:
@@ -286,7 +298,7 @@ class EntropyMetricsCallback(BaseCallback):
                 self.logger.record(f"policy/{key}", entry[key])
 
     def _on_training_end(self) -> None:
-        self._finish_kl()
+        self.end_update()
 
 
 class EntropyScheduleCallback(EntropyMetricsCallback):

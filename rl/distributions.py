@@ -51,7 +51,6 @@ $|\mu|$ grows. So no projection of the std alone can guarantee $\mathcal H \ge \
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch as th
 from gymnasium import spaces
@@ -89,7 +88,9 @@ __all__ = [
     "ProjectedDistribution",
     "ProjectedMultiCategoricalDistribution",
     "ProjectedStateDependentNoiseDistribution",
+    "max_bound",
     "max_entropy",
+    "max_log_std",
     "projected_distribution",
 ]
 
@@ -120,6 +121,48 @@ def max_entropy(action_space: spaces.Space) -> float:
         "action_space must be Box, Discrete, MultiDiscrete or MultiBinary, got "
         f"{type(action_space).__name__}"
     )
+
+
+def max_log_std(dtype: th.dtype = th.float32) -> float:
+    r"""The largest log-std a Gaussian policy can use in ``dtype``:
+    $L = \tfrac12\log(\text{finfo.max}) - \log 10$ (42.06 in float32, 352.6 in float64).
+
+    ``torch.distributions.Normal`` squares both the std and the deviation of an action from the
+    mean in ``log_prob``; with $\sigma \le e^L$ both stay finite for every action within
+    $10\sigma$ of the mean (any other has probability below $10^{-22}$).
+
+    Args:
+        dtype: a floating-point dtype (the policy's).
+
+    Returns:
+        $L$, in nats.
+    """
+    return 0.5 * math.log(th.finfo(dtype).max) - math.log(10.0)
+
+
+def max_bound(action_space: spaces.Space, dtype: th.dtype = th.float32) -> float:
+    r"""The largest bound $\beta$ a policy on ``action_space`` can keep in ``dtype``.
+
+    `max_entropy()` for ``Discrete``, ``MultiDiscrete`` and ``MultiBinary``; for a ``Box`` of
+    $d$ dimensions, the entropy of the Gaussian whose every std is $e^L$ (`max_log_std()`),
+    $\tfrac d2\log(2\pi e) + dL$ (43.48 for $d = 1$ in float32): the entropy of a diagonal
+    Gaussian is $\tfrac d2\log(2\pi e) + \sum_i\log\sigma_i$, so a larger bound needs some
+    $\sigma_i > e^L$, whose variance or actions overflow.
+
+    Args:
+        action_space: a ``Box``, ``Discrete``, ``MultiDiscrete`` or ``MultiBinary`` space.
+        dtype: the policy's floating-point dtype.
+
+    Returns:
+        The largest bound, in nats.
+
+    Raises:
+        ValueError: for any other space.
+    """
+    if isinstance(action_space, spaces.Box):
+        d = int(math.prod(action_space.shape))
+        return d * (0.5 * math.log(2.0 * math.pi * math.e) + max_log_std(dtype))
+    return max_entropy(action_space)
 
 
 class ProjectedDistribution:
@@ -182,6 +225,8 @@ class ProjectedDiagGaussianDistribution(ProjectedDistribution, DiagGaussianDistr
     """
 
     projection: GaussianEntropyProjection
+    _cached_std: tuple[th.Tensor, float, th.Tensor] | None = None
+    """``(log_std, bound, std)`` of the last projection without a graph."""
 
     def proba_distribution(  # type: ignore[override]
         self, mean_actions: th.Tensor, log_std: th.Tensor
@@ -204,15 +249,21 @@ class ProjectedDiagGaussianDistribution(ProjectedDistribution, DiagGaussianDistr
         return self
 
     def _rollout_std(self, log_std: th.Tensor) -> th.Tensor:
-        # the std is one for all states and only changes with an update (which bumps log_std's
-        # _version), a move (.to() swaps its data) or the bound, so a rollout computes it once
+        # The std is one for all states and changes only with log_std or the bound, so a rollout
+        # projects once and compares log_std's d values per step. Measured on PPO-Inq Pendulum
+        # with the bound active: a policy step costs 1.6x as much without it (see _STD_CACHE_COST).
         beta = self.projection.min_entropy
-        key = (log_std._version, log_std.data_ptr(), beta)
-        cached = self.__dict__.get("_cached_std")
-        if cached is None or cached[0] is not log_std or cached[1] != key:
+        cached = self._cached_std
+        if not (
+            cached is not None
+            and cached[1] == beta
+            and cached[0].dtype == log_std.dtype
+            and cached[0].device == log_std.device
+            and th.equal(cached[0], log_std)
+        ):
             with th.no_grad():
                 std = self._projected_std(log_std, beta)
-            cached = self.__dict__["_cached_std"] = (log_std, key, std)
+            cached = self._cached_std = (log_std.detach().clone(), beta, std)
         return cached[2]
 
     def _projected_std(self, log_std: th.Tensor, beta: float) -> th.Tensor:
@@ -226,12 +277,6 @@ class ProjectedDiagGaussianDistribution(ProjectedDistribution, DiagGaussianDistr
     def unprojected_entropy(self) -> th.Tensor:
         raw = gaussian_entropy_log_std(self.log_std_unprojected.detach().double())
         return raw.expand(self.distribution.loc.shape[:-1])
-
-    def __getstate__(self) -> dict[str, Any]:
-        # a copy's log_std is a new tensor whose version counter starts again: drop the cache
-        state = self.__dict__.copy()
-        state.pop("_cached_std", None)
-        return state
 
 
 class ProjectedStateDependentNoiseDistribution(
@@ -510,7 +555,27 @@ def projected_distribution(
             "squash_output=False (SB3 then clips actions to the Box bounds)"
         )
     projection = _projection_layer(dist, float(min_entropy), softmax_method, bool(exact))
-    twin = cls.__new__(cls)
-    twin.__dict__.update(dist.__dict__)
+    twin = _twin(cls, dist)
     twin.projection = projection
     return twin
+
+
+def _twin(cls: type[ProjectedDistribution], dist: Distribution) -> ProjectedDistribution:
+    """A ``cls`` built with the constructor arguments of ``dist``, holding gSDE's sampled state."""
+    if isinstance(dist, StateDependentNoiseDistribution):
+        twin = cls(  # type: ignore[call-arg]
+            dist.action_dim,
+            full_std=dist.full_std,
+            use_expln=dist.use_expln,
+            squash_output=dist.bijector is not None,
+            learn_features=dist.learn_features,
+            epsilon=dist.epsilon,
+        )
+        twin.latent_sde_dim = dist.latent_sde_dim  # type: ignore[attr-defined]
+        for name in ("weights_dist", "exploration_mat", "exploration_matrices"):
+            if hasattr(dist, name):  # set by proba_distribution_net / sample_weights
+                setattr(twin, name, getattr(dist, name))
+        return twin
+    if isinstance(dist, MultiCategoricalDistribution | BernoulliDistribution):
+        return cls(dist.action_dims)  # type: ignore[call-arg]
+    return cls(dist.action_dim)  # type: ignore[call-arg, attr-defined]

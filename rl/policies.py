@@ -56,7 +56,9 @@ from rl.distributions import (
     ProjectedDiagGaussianDistribution,  # noqa: F401  (importable from here, as before)
     ProjectedDistribution,
     ProjectedStateDependentNoiseDistribution,
+    max_bound,
     max_entropy,
+    max_log_std,
     projected_distribution,
 )
 
@@ -267,11 +269,19 @@ class ProjectedPolicyMixin:
             raise ValueError(f"min_entropy must be a float, got {value!r}") from None
         if not math.isfinite(value):
             raise ValueError(f"min_entropy must be finite, got {value}")
-        top = max_entropy(self.action_space)
+        dtype = next(self.parameters()).dtype  # type: ignore[attr-defined]
+        top = max_bound(self.action_space, dtype)
         if value > top + 1e-12:
+            what = (
+                f"the largest entropy of a {str(dtype).removeprefix('torch.')} Gaussian on "
+                f"{self.action_space} whose stds stay below exp({max_log_std(dtype):.4g}), "
+                "beyond which its variance or its actions overflow"
+                if isinstance(self.action_space, spaces.Box)
+                else f"the largest entropy of {self.action_space}"
+            )
             raise ValueError(
-                f"min_entropy must be <= {top:.6g}, the largest entropy of {self.action_space} "
-                f"(allowed range (-inf, {top:.6g}]), got {value}"
+                f"min_entropy must be <= {top:.6g}, {what} (allowed range (-inf, {top:.6g}]), "
+                f"got {value}"
             )
 
     @property

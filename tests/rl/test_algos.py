@@ -1,3 +1,4 @@
+import copy
 import math
 
 import numpy as np
@@ -7,7 +8,12 @@ from gymnasium import spaces
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.envs import IdentityEnvMultiBinary, IdentityEnvMultiDiscrete
+from stable_baselines3.common.distributions import kl_divergence
+from stable_baselines3.common.envs import IdentityEnv as IdentityEnvDiscrete
+from stable_baselines3.common.envs import (
+    IdentityEnvMultiBinary,
+    IdentityEnvMultiDiscrete,
+)
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 
 import rl
@@ -245,10 +251,10 @@ def test_aliases_defaults_and_rejections():
             cls("MlpPolicy", "Pendulum-v1", use_sde=True, policy_kwargs={"squash_output": True})
         with pytest.raises(ValueError, match="ActorCriticPolicy subclass"):
             cls(BasePolicy, "CartPole-v1")
-        # SB3's own policy class is made projected; policy_class stays what was given
+        # SB3's own policy class is made projected, and policy_class is the class built
         model = cls(ActorCriticPolicy, "CartPole-v1", n_steps=64, batch_size=64)
         assert type(model.policy) is ProjectedActorCriticPolicy
-        assert model.policy_class is ActorCriticPolicy
+        assert model.policy_class is ProjectedActorCriticPolicy
         assert set(cls.policy_aliases) == {"MlpPolicy", "CnnPolicy", "MultiInputPolicy"}
         with pytest.raises(ValueError, match="entropy_end"):
             cls("MlpPolicy", "CartPole-v1", entropy_end=float("nan"))
@@ -287,3 +293,164 @@ def test_linear_schedule():
         LinearEntropySchedule(start=float("inf"), end=0.0)
     with pytest.raises(ValueError, match="n_iterations"):
         s.begin(0, restart=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cls", [PPOInq, TRPOInq])
+@pytest.mark.parametrize("n_iterations", [1, 3])
+def test_each_iteration_logs_the_kl_of_its_own_update(cls, n_iterations, tmp_path):
+    """One log line per iteration, at the rollout's step, with the KL between the policy before
+    and after the update trained on that rollout (on its states) and the update's train/*."""
+    import pandas as pd
+    from stable_baselines3.common.logger import configure
+
+    before, after = [], []
+
+    class KeepPolicyBeforeUpdate(BaseCallback):
+        def _on_step(self):
+            return True
+
+        def _on_rollout_end(self):
+            obs = rollout_obs(self.model)
+            with torch.no_grad():
+                before.append((obs, copy.copy(self.model.policy.get_distribution(obs))))
+
+    class KlAfterUpdate(cls):
+        def train(self):
+            super().train()
+            obs, old = before[-1]
+            with torch.no_grad():
+                after.append(float(kl_divergence(old, self.policy.get_distribution(obs)).mean()))
+
+    model = small(KlAfterUpdate, "CartPole-v1", entropy_start=0.69, entropy_end=0.6)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(256 * n_iterations, callback=KeepPolicyBeforeUpdate())
+    log = pd.read_csv(tmp_path / "progress.csv")
+    assert len(log) == len(after) == n_iterations
+    hist = model.entropy_history
+    np.testing.assert_array_equal(log["time/total_timesteps"], [h["timesteps"] for h in hist])
+    np.testing.assert_allclose(log["policy/kl_old_new"], after, rtol=1e-6)
+    np.testing.assert_allclose([h["kl_old_new"] for h in hist], after, rtol=1e-6)
+    assert (log["policy/kl_old_new"] > 0).all()
+    train_key = "train/approx_kl" if cls is PPOInq else "train/kl_divergence_loss"
+    assert log[train_key].notna().all()  # the update of the same iteration, the last one too
+
+
+def _tiny(cls, env_id, **kwargs):
+    kw = {"n_steps": 128, "seed": 0, "device": "cpu", **kwargs}
+    if issubclass(cls, PPO):
+        kw.setdefault("batch_size", 64)
+        kw.setdefault("n_epochs", 2)
+    else:
+        kw.setdefault("n_critic_updates", 1)
+    return cls("MlpPolicy", env_id, **kw)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])
+@pytest.mark.parametrize("base, inq", [(PPO, PPOInq), (TRPO, TRPOInq)], ids=["PPO", "TRPO"])
+def test_a_plain_zip_loads_into_the_inq_class_and_back(base, inq, env_id, tmp_path):
+    """A pretrained PPO / TRPO fine-tuned with the bound: its weights load, the schedule starts
+    from its default on the loaded policy; the Inq zip loads into the plain class again."""
+    plain = _tiny(base, env_id)
+    plain.learn(256)
+    if env_id == "Pendulum-v1":  # a pretrained std, far from the initial one
+        with torch.no_grad():
+            plain.policy.log_std.fill_(-0.7)
+        start = 0.5 * math.log(2 * math.pi * math.e) - 0.7
+    else:
+        start = 0.99 * math.log(2)
+    plain.save(tmp_path / "plain")
+    model = inq.load(tmp_path / "plain", env=plain.get_env())
+    assert isinstance(model.policy, ProjectedActorCriticPolicy)
+    loaded = model.policy.state_dict()
+    for key, value in plain.policy.state_dict().items():
+        torch.testing.assert_close(loaded[key], value, rtol=0, atol=0, msg=key)
+    obs = rollout_obs(plain)
+    with torch.no_grad():  # the same policy (the default bound does not bind here)
+        ours = model.policy.get_distribution(obs).distribution
+        theirs = plain.policy.get_distribution(obs).distribution
+    for name in ("probs",) if env_id == "CartPole-v1" else ("loc", "scale"):
+        torch.testing.assert_close(getattr(ours, name), getattr(theirs, name))
+    checker = BoundChecker()
+    model.learn(256, callback=checker)
+    assert model.entropy_schedule.start == pytest.approx(start, abs=1e-6)
+    assert model.entropy_history[0]["min_entropy"] == pytest.approx(start, abs=1e-6)
+    assert min(checker.min_gap) >= -TOL
+    model.save(tmp_path / "inq")
+    back = base.load(tmp_path / "inq")
+    assert back.policy.min_entropy == model.policy.min_entropy
+    for key, value in model.policy.state_dict().items():
+        torch.testing.assert_close(back.policy.state_dict()[key], value, rtol=0, atol=0, msg=key)
+    again = inq.load(tmp_path / "inq")  # the Inq zip keeps its schedule
+    assert again.entropy_schedule == model.entropy_schedule
+
+
+@pytest.mark.slow
+def test_a_plain_zip_loads_with_a_schedule_given_to_load(tmp_path):
+    plain = _tiny(PPO, "CartPole-v1")
+    plain.save(tmp_path / "plain")
+    model = PPOInq.load(tmp_path / "plain", env=plain.get_env(), entropy_start=0.5, entropy_end=0.3)
+    assert model.entropy_schedule.start == 0.5 and model.policy.min_entropy == 0.5
+    model.learn(256)
+    assert [h["min_entropy"] for h in model.entropy_history] == pytest.approx([0.5, 0.3])
+    with pytest.raises(ValueError, match="entropy_start"):
+        PPOInq.load(tmp_path / "plain", entropy_start=0.7)
+
+
+def test_bounds_no_float_std_can_reach_are_refused_at_construction():
+    top = 0.5 * math.log(2 * math.pi * math.e) + 0.5 * math.log(torch.finfo(torch.float32).max)
+    top -= math.log(10)  # max_bound of a one-dimensional float32 Gaussian: 43.478
+    assert rl.distributions.max_bound(spaces.Box(-1, 1, (1,))) == pytest.approx(top)
+    assert rl.distributions.max_bound(spaces.Box(-1, 1, (3, 2))) == pytest.approx(6 * top)
+    assert rl.distributions.max_bound(spaces.Box(-1, 1, (1,)), torch.float64) > 350
+    assert rl.distributions.max_bound(spaces.Discrete(5)) == pytest.approx(math.log(5))
+    for cls in (PPOInq, TRPOInq):
+        for name in ("entropy_start", "entropy_end"):
+            with pytest.raises(ValueError, match=rf"{name} must be <= 43.4778.*float32.*60"):
+                cls("MlpPolicy", "Pendulum-v1", **{name: 60.0})
+        model = cls("MlpPolicy", "Pendulum-v1", entropy_start=43.4, n_steps=64)
+        with pytest.raises(ValueError, match=r"min_entropy must be <= 43.4778"):
+            model.policy.min_entropy = 43.5
+        for n in (2, 5):
+            with pytest.raises(ValueError, match=r"entropy_start must be .*allowed range"):
+                cls("MlpPolicy", IdentityEnvDiscrete(n), entropy_start=math.log(n) + 1e-3)
+
+
+@pytest.mark.slow
+def test_the_largest_bound_trains_without_overflow():
+    """Just below the limit the std is about exp(42): rollouts and updates stay finite."""
+    model = _tiny(PPOInq, "Pendulum-v1", entropy_start=43.4, entropy_end=43.4)
+    model.learn(256)
+    assert model.entropy_history[-1]["entropy_min"] >= 43.4 - 1e-3
+    assert all(torch.isfinite(p).all() for p in model.policy.parameters())
+
+
+def test_user_callbacks_of_every_form_run_after_the_schedule():
+    """None, a callback, a list of them or a bare function, as SB3's learn takes them; the
+    schedule runs first, so a user's callback sees the rollout's bound at its start."""
+    bounds, calls = [], []
+
+    class Bounds(BaseCallback):
+        def _on_step(self):
+            return True
+
+        def _on_rollout_start(self):
+            bounds.append(self.model.policy.min_entropy)
+
+    def steps(locals_, globals_):
+        calls.append(locals_["n_steps"])
+        return True
+
+    for callback, expected_bounds, expected_calls in (
+        (None, [], 0),
+        (Bounds(), [0.69, 0.6], 0),
+        ([Bounds(), Bounds()], [0.69, 0.69, 0.6, 0.6], 0),
+        (steps, [], 128),
+    ):
+        bounds.clear()
+        calls.clear()
+        model = small(PPOInq, "CartPole-v1", entropy_start=0.69, entropy_end=0.6, n_steps=64)
+        model.learn(128, callback=callback)
+        assert bounds == pytest.approx(expected_bounds) and len(calls) == expected_calls
+        assert [h["min_entropy"] for h in model.entropy_history] == pytest.approx([0.69, 0.6])

@@ -268,15 +268,18 @@ def test_code_for_the_base_class_runs_with_the_inq_class(pair, example, tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("cls", [PPOInq, TRPOInq])
-def test_custom_policy_class_is_projected_and_stays_the_policy_class(cls, tmp_path):
+@pytest.mark.parametrize("cls, base", [(PPOInq, PPO), (TRPOInq, TRPO)], ids=["PPO", "TRPO"])
+def test_custom_policy_class_is_projected_and_loads_into_both_classes(cls, base, tmp_path):
     model = _program(cls, "CartPole-v1", MyActorCriticPolicy, tmp_path)
-    assert model.policy_class is MyActorCriticPolicy
+    assert issubclass(model.policy_class, MyActorCriticPolicy)
+    assert issubclass(model.policy_class, ProjectedPolicyMixin)
     assert isinstance(model.policy, MyActorCriticPolicy)
     assert isinstance(model.policy, ProjectedPolicyMixin)
-    loaded = cls.load(tmp_path / "m")
-    assert isinstance(loaded.policy, MyActorCriticPolicy)
-    assert isinstance(loaded.policy, ProjectedPolicyMixin)
+    for loader in (cls, base):
+        loaded = loader.load(tmp_path / "m")
+        assert isinstance(loaded.policy, MyActorCriticPolicy)
+        assert isinstance(loaded.policy, ProjectedPolicyMixin)
+        assert loaded.policy.min_entropy == model.policy.min_entropy
 
 
 def test_nested_dict_observations_rejected_as_by_sb3_and_flattened_they_work():
@@ -308,19 +311,17 @@ def test_tb_log_name_defaults_as_sb3(tmp_path):
 
 
 def test_cpu_recommendation_warning_kept():
-    """SB3 warns when its MlpPolicy is put on a GPU; so do the Inq classes (not for CNNs)."""
-    gpu = torch.device("cuda")
+    """SB3 warns when its MlpPolicy is put on another device than the CPU; so do the Inq
+    classes (not for CNNs). The meta device stands in for a GPU."""
     for base, inq in ((PPO, PPOInq), (TRPO, TRPOInq)):
         for policy, expected in (("MlpPolicy", True), ("CnnPolicy", False)):
-            env = FakeImageEnv(screen_height=36, screen_width=36)
             for cls in (base, inq):
-                model = cls(policy, env, device="cpu")
-                model.device = gpu  # what a CUDA machine would have (the warning reads it)
+                env = FakeImageEnv(screen_height=36, screen_width=36)
                 with warnings.catch_warnings(record=True) as caught:
                     warnings.simplefilter("always")
-                    model._maybe_recommend_cpu()
+                    cls(policy, env, device="meta")
                 hits = [w for w in caught if "primarily intended to run on the CPU" in str(w)]
-                assert bool(hits) == expected, (cls.__name__, policy)
+                assert len(hits) == expected, (cls.__name__, policy)
 
 
 @pytest.mark.slow

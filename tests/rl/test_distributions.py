@@ -244,3 +244,15 @@ def test_max_entropy():
     assert max_entropy(spaces.Box(-1, 1, (2,))) == math.inf
     with pytest.raises(ValueError, match="action_space"):
         max_entropy(spaces.Tuple([spaces.Discrete(2)]))
+
+
+@pytest.mark.parametrize(
+    "kind", ["gaussian", "gsde", "categorical", "multicategorical", "bernoulli"]
+)
+def test_twin_is_built_by_the_constructor_and_holds_every_state_of_the_base(kind):
+    base, twin, _ = _make(kind, 0.5)
+    assert type(twin).__mro__[2] is type(base) and twin is not base
+    state = {k: v for k, v in vars(twin).items() if k != "projection"}
+    assert state.keys() == vars(base).keys()
+    for key, value in vars(base).items():
+        assert state[key] is value or state[key] == value, key
