@@ -405,6 +405,10 @@ def test_bounds_no_float_std_can_reach_are_refused_at_construction():
     assert rl.distributions.max_bound(spaces.Box(-1, 1, (3, 2))) == pytest.approx(6 * top)
     assert rl.distributions.max_bound(spaces.Box(-1, 1, (1,)), torch.float64) > 350
     assert rl.distributions.max_bound(spaces.Discrete(5)) == pytest.approx(math.log(5))
+    # the limit: where a deviation of 10 std, squared as Normal.log_prob squares it, overflows
+    for dtype in (torch.float32, torch.float64):
+        std = torch.tensor(math.exp(rl.distributions.max_log_std(dtype)), dtype=dtype)
+        assert torch.isfinite((9.99 * std) ** 2) and not torch.isfinite((10.01 * std) ** 2)
     for cls in (PPOInq, TRPOInq):
         for name in ("entropy_start", "entropy_end"):
             with pytest.raises(ValueError, match=rf"{name} must be <= 43.4778.*float32.*60"):
