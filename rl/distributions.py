@@ -250,8 +250,11 @@ class ProjectedDiagGaussianDistribution(ProjectedDistribution, DiagGaussianDistr
 
     def _rollout_std(self, log_std: th.Tensor) -> th.Tensor:
         # The std is one for all states and changes only with log_std or the bound, so a rollout
-        # projects once and compares log_std's d values per step. Measured on PPO-Inq Pendulum
-        # with the bound active: a policy step costs 1.6x as much without it (see _STD_CACHE_COST).
+        # projects once and then compares log_std's d values per step. It pays end to end: with
+        # the bound active in every rollout, learn() on Pendulum takes 0.85x (PPO-Inq) and 0.81x
+        # (TRPO-Inq) the CPU time it takes without the cache; 0.89-0.99x where the bound is
+        # inactive (medians of 6 alternated runs of 4096 steps, experiments.benchmarks.sb3's
+        # time_learn, on a shared 2-core machine).
         beta = self.projection.min_entropy
         cached = self._cached_std
         if not (
