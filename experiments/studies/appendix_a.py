@@ -38,7 +38,7 @@ from matplotlib.figure import Figure
 from torch import Tensor
 
 from experiments.runner import Run
-from experiments.studies.plotting import format_mean_std, write_table
+from experiments.studies.plotting import format_mean_std, save_figure, write_table
 from projection_layers import SoftmaxEntropyProjection
 
 __all__ = ["METHODS", "Config", "lagrangian_solution", "report", "run", "runs"]
@@ -321,7 +321,7 @@ def _example_figure(cfg: Config, res: dict[str, Any], steps: list[int], path: Pa
     for ax in (ax_obj, ax_kl):
         ax.set_xlim(left=0)
         ax.grid(True, alpha=0.3)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
 
 
 def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
@@ -392,4 +392,4 @@ def _kl_figure(res: list[dict[str, Any]], steps: list[int], path: Path) -> None:
     ax.set_title(f"KL to the Lagrangian optimum: median, 10-90 % of {len(res)} problems")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)

@@ -47,8 +47,8 @@ A run checkpoints itself every ten policy iterations under ``<out>/checkpoints/<
 half-way (Ctrl-C, a lost machine), the same command continues it from its last checkpoint, and
 its record lists the timesteps where it did (``resumed_at``).
 
-Like every study, this module reads top to bottom (config, runs, training, report), which makes
-it longer than the library's modules.
+The module reads top to bottom: config, runs, training, then the report (figure, tables,
+claims).
 """
 
 from __future__ import annotations
@@ -64,14 +64,22 @@ from typing import Any
 import numpy as np
 
 from experiments.runner import Run
-from experiments.studies.plotting import format_mean_std, markdown_table, plot_mean_std, write_table
+from experiments.studies.plotting import (
+    format_mean_std,
+    markdown_table,
+    plot_mean_std,
+    save_figure,
+    stack_curves,
+    write_table,
+    write_text,
+)
 from experiments.studies.sb3_variants import (
     ALGOS,
-    family,
     final_value,
     history_lists,
     make_variant,
     train_run,
+    variant,
     variant_kwargs,
 )
 
@@ -208,7 +216,7 @@ def algo_kwargs(cfg: Config, env_id: str, algo: str) -> dict[str, Any]:
     Raises:
         ValueError: for an unknown ``algo``.
     """
-    name = family(algo)
+    name = variant(algo).base
     kwargs = copy.deepcopy(getattr(cfg, name))
     kwargs.update(copy.deepcopy(getattr(cfg, f"{name}_env").get(env_id, {})))
     return variant_kwargs(algo, kwargs, cfg.bonus_ent_coef)
@@ -325,35 +333,25 @@ def run(cfg: Config, run: Run, writer: Any, checkpoint_dir: str | None = None) -
     }
 
 
-def _pad(curves: list[list[float]]) -> np.ndarray:
-    """Stacks curves of (nearly) equal length, padding the shorter ones with NaN."""
-    n = max(len(c) for c in curves)
-    return np.array([list(c) + [math.nan] * (n - len(c)) for c in curves], dtype=float)
+_ByKey = dict[tuple[str, str], list[tuple[int, dict]]]
+"""(task, variant) -> ``(seed, result)`` of its runs, in the order of `runs()`."""
 
 
-def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
-    """Writes ``appendix_b.png`` (return per iteration, entropy of the first run),
-    ``appendix_b.md`` (final returns, mean +/- std over seeds; how close the -Inq policies stay to
-    the bound; where every variant's entropy ends; the claims with their intervals) and
-    ``appendix_b_claims.png``, and prints the tables.
-
-    Args:
-        cfg: the config.
-        results: run id -> result of `run()` (a partial set is fine: missing runs are left
-            out, and the table says how many seeds each cell has).
-        outdir: where to write.
-    """
-    from matplotlib.figure import Figure
-
-    by_key: dict[tuple[str, str], list[tuple[int, dict]]] = {}
+def _by_key(cfg: Config, results: dict[str, dict]) -> _ByKey:
+    out: _ByKey = {}
     for run_ in runs(cfg):
         res = results.get(run_.id)
         if res is not None:
-            by_key.setdefault((run_.params["env"], run_.params["algo"]), []).append(
-                (run_.seed, res)
-            )
-    envs = [e for e in cfg.envs if any((e, a) in by_key for a in cfg.algos)]
-    algos = [a for a in cfg.algos if any((e, a) in by_key for e in envs)]
+            key = (run_.params["env"], run_.params["algo"])
+            out.setdefault(key, []).append((run_.seed, res))
+    return out
+
+
+def _figure(envs: list[str], algos: list[str], by_key: _ByKey, path: Path) -> None:
+    """``appendix_b.png``: per task, the return per iteration (mean +/- std over seeds; top)
+    and the entropy of each variant's first run (bottom; dashed: the bound)."""
+    from matplotlib.figure import Figure
+
     colors = {a: f"C{i}" for i, a in enumerate(ALGOS)}
     fig = Figure(figsize=(4.0 * max(len(envs), 1), 6.5), layout="constrained")
     axes = fig.subplots(2, max(len(envs), 1), squeeze=False)
@@ -363,12 +361,12 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             entries = by_key.get((env, algo))
             if not entries:
                 continue
-            returns = _pad([r["return"] for _, r in entries])
+            returns = stack_curves([r["return"] for _, r in entries])
             x = np.asarray(max((r["timesteps"] for _, r in entries), key=len), dtype=float)
             plot_mean_std(top, x, returns, label=algo, color=colors[algo])
             first = min(entries, key=lambda e: e[0])[1]
             bottom.plot(first["timesteps"], first["entropy"], color=colors[algo], label=algo)
-            if algo.endswith("-Inq"):
+            if variant(algo).bounded:
                 bottom.plot(
                     first["timesteps"], first["min_entropy"], color=colors[algo], ls="--", lw=0.8
                 )
@@ -383,9 +381,14 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     if envs:
         axes[0, 0].legend(fontsize="small")
         axes[1, 0].legend(fontsize="small", title="dashed: bound", title_fontsize="small")
-    outdir.mkdir(parents=True, exist_ok=True)
-    fig.savefig(outdir / "appendix_b.png", dpi=110)
+    save_figure(fig, path)
 
+
+def _returns_table(
+    cfg: Config, envs: list[str], algos: list[str], by_key: _ByKey, path: Path
+) -> str:
+    """Writes the final-return table (mean +/- std over seeds per task and variant) to ``path``
+    and returns its text."""
     rows = []
     for algo in algos:
         row: list[Any] = [algo]
@@ -394,8 +397,8 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             finals = [f for f in finals if not math.isnan(f)]
             row.append(f"{format_mean_std(finals, '.0f')} (n={len(finals)})" if finals else "n/a")
         rows.append(row)
-    text = write_table(
-        outdir / "appendix_b.md",
+    return write_table(
+        path,
         ["variant", *envs],
         rows,
         title=(
@@ -403,8 +406,13 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             f"mean ± std over seeds), {cfg.total_timesteps} steps"
         ),
     )
+
+
+def _bound_gap_text(envs: list[str], algos: list[str], by_key: _ByKey) -> str:
+    """How close the ``-Inq`` policies stay to the bound in the second half of training (empty
+    without a bounded variant)."""
     gap_rows = []
-    for algo in [a for a in algos if a.endswith("-Inq")]:
+    for algo in [a for a in algos if variant(a).bounded]:
         row = [algo]
         for env in envs:
             gaps, steps = [], []
@@ -416,25 +424,44 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
                 steps.append(float(bound[0] - bound[-1]) / max(len(bound) - 1, 1))
             row.append(f"{np.mean(gaps):.3f} ({np.mean(steps):.3f})" if gaps else "n/a")
         gap_rows.append(row)
-    if gap_rows:
-        text += (
-            "\nPolicy entropy minus the bound in force, mean over the second half of the "
-            "iterations and the seeds, in nats (in brackets: the step by which the bound falls "
-            "per iteration). The bound of iteration k is set before its rollout; a gap of about "
-            "one step means the update after the previous rollout ended on that rollout's "
-            "bound, i.e. the constraint binds.\n\n"
-        )
-        text += markdown_table(["entropy - bound (step)", *envs], gap_rows)
+    if not gap_rows:
+        return ""
+    return (
+        "\nPolicy entropy minus the bound in force, mean over the second half of the "
+        "iterations and the seeds, in nats (in brackets: the step by which the bound falls "
+        "per iteration). The bound of iteration k is set before its rollout; a gap of about "
+        "one step means the update after the previous rollout ended on that rollout's "
+        "bound, i.e. the constraint binds.\n\n"
+    ) + markdown_table(["entropy - bound (step)", *envs], gap_rows)
+
+
+def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
+    """Writes ``appendix_b.png`` (return per iteration, entropy of the first run),
+    ``appendix_b.md`` (final returns, mean +/- std over seeds; how close the -Inq policies stay to
+    the bound; where every variant's entropy ends; the claims with their intervals) and
+    ``appendix_b_claims.png``, and prints the tables.
+
+    Args:
+        cfg: the config.
+        results: run id -> result of `run()` (a partial set is fine: missing runs are left
+            out, and the table says how many seeds each cell has).
+        outdir: where to write.
+    """
+    by_key = _by_key(cfg, results)
+    envs = [e for e in cfg.envs if any((e, a) in by_key for a in cfg.algos)]
+    algos = [a for a in cfg.algos if any((e, a) in by_key for e in envs)]
+    _figure(envs, algos, by_key, outdir / "appendix_b.png")
+    text = _returns_table(cfg, envs, algos, by_key, outdir / "appendix_b.md")
+    text += _bound_gap_text(envs, algos, by_key)
     text += _end_entropy_text(cfg, by_key, envs, algos)
     text += _claims_text(cfg, by_key, envs, outdir)
-    with open(outdir / "appendix_b.md", "w", encoding="utf-8") as f:
-        f.write(text)
+    write_text(outdir / "appendix_b.md", text)
     print(text)
 
 
 def _end_entropy_text(
     cfg: Config,
-    by_key: dict[tuple[str, str], list[tuple[int, dict]]],
+    by_key: _ByKey,
     envs: list[str],
     algos: list[str],
 ) -> str:
@@ -456,7 +483,7 @@ def _end_entropy_text(
         bounds = [
             float(r["min_entropy"][-1])
             for algo in algos
-            if algo.endswith("-Inq")
+            if variant(algo).bounded
             for _, r in by_key.get((env, algo), [])
         ]
         bound_row.append(f"{bounds[0]:.2f}" if bounds else "n/a")
@@ -469,9 +496,7 @@ def _end_entropy_text(
     )
 
 
-def _claims_text(
-    cfg: Config, by_key: dict[tuple[str, str], list[tuple[int, dict]]], envs: list[str], outdir
-) -> str:
+def _claims_text(cfg: Config, by_key: _ByKey, envs: list[str], outdir: Path) -> str:
     """Does the bound help? P(X-Inq > X) of the final return, per task and over all tasks (the
     mean of the per-task probabilities), with 95% stratified-bootstrap intervals; and the
     final return's IQM per task. Writes ``appendix_b_claims.png``."""
@@ -486,7 +511,7 @@ def _claims_text(
     def finals(algo: str, tasks: list[str]) -> list[list[float]]:
         return [[r["final_return"] for _, r in by_key.get((env, algo), [])] for env in tasks]
 
-    pairs = [(a, a.removesuffix("-Inq")) for a in cfg.algos if a.endswith("-Inq")]
+    pairs = [(a, variant(a).baseline) for a in cfg.algos if variant(a).bounded]
     pairs = [(x, y) for x, y in pairs if y in cfg.algos]
     complete = [e for e in envs if all(by_key.get((e, a)) for pair in pairs for a in pair)]
     if not pairs or not complete:

@@ -23,7 +23,7 @@ $f^* + 10^{t}$, $t = 2, 1.8, \dots, -8$. The runtime ECDF of a dimension is the 
 $\log_{10}(x/d) \in [0, \log_{10}\text{budget}]$ and normalized to [0, 1] (1: every target at the
 first evaluation; 0: none within the budget). The report writes ``bbob.png`` (the ECDFs, one panel
 per d), ``bbob.md`` (areas per d and algorithm with 95% bootstrap intervals over problems, and the
-difference to CMA-ES per function group) and ``bbob_summary.json``.
+area per function group) and ``bbob_summary.json``.
 
     python -m experiments configs/bbob.yaml            # full (hours on one core)
     python -m experiments configs/bbob_reduced.yaml    # minutes
@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from experiments.runner import Run
-from experiments.studies.plotting import write_table
+from experiments.studies.plotting import save_figure, write_table, write_text
 from experiments.tools.cma_es import CMAES
 from rl.search import MORE, REPS, ProjectionPS
 
@@ -297,72 +297,70 @@ def ecdf_area(log_rt: np.ndarray, budget: float) -> float:
     return float(np.mean(np.clip(1.0 - clipped / top, 0.0, 1.0)))
 
 
-def _bootstrap(log_rt: np.ndarray, budget: float, n: int = 1000) -> tuple[float, float]:
-    gen = np.random.default_rng(0)
-    p = log_rt.shape[0]
-    vals = [ecdf_area(log_rt[gen.integers(0, p, p)], budget) for _ in range(n)]
-    return float(np.percentile(vals, 2.5)), float(np.percentile(vals, 97.5))
+def _area_interval(log_rt: np.ndarray, budget: float) -> tuple[float, float]:
+    """95% bootstrap interval of the ECDF area over problems: the area is the mean of the
+    per-problem areas (every problem has the same 51 targets), resampled by
+    [`mean_interval()`][experiments.studies.statistics.mean_interval]."""
+    from experiments.studies.statistics import mean_interval
+
+    per_problem = [ecdf_area(row[None], budget) for row in log_rt]
+    _, low, high = mean_interval(per_problem)
+    return low, high
 
 
-def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
-    """Writes ``bbob.png``, ``bbob.md`` and ``bbob_summary.json``; with ``cfg.cocopp``, cocopp's
-    output in ``ppdata``.
+def _group_areas(result: dict[str, Any], log_rt: np.ndarray, budget: float) -> dict[str, float]:
+    """ECDF area per function group of `GROUPS` that has problems in ``result``."""
+    groups = {}
+    for g, fs in GROUPS.items():
+        mask = np.array([p["function"] in fs for p in result["problems"]])
+        if mask.any():
+            groups[g] = ecdf_area(log_rt[mask], budget)
+    return groups
 
-    Args:
-        cfg: the config.
-        results: run id -> result of `run()`.
-        outdir: where to write.
-    """
+
+def _figure(cfg: Config, by: dict, dims: list[int], algos: list[str], path: Path) -> None:
+    """``bbob.png``: the runtime ECDF of each algorithm, one panel per dimension."""
     from matplotlib.figure import Figure
 
-    if not results:
-        return
-    by = {(r["algo"], r["dim"]): r for r in results.values()}
-    dims = [d for d in cfg.dims if any(k[1] == d for k in by)]
-    algos = [a for a in cfg.algos if any(k[0] == a for k in by)]
     fig = Figure(figsize=(3.6 * len(dims), 3.4), layout="constrained")
     axes = fig.subplots(1, len(dims), squeeze=False)[0]
     grid = np.linspace(0.0, math.log10(cfg.budget), 200)
-    summary: dict[str, Any] = {"ecdf_area": {}, "groups": {}}
-    rows = []
-    for j, d in enumerate(dims):
-        ax = axes[j]
+    for ax, d in zip(axes, dims, strict=True):
         for i, algo in enumerate(algos):
-            if (algo, d) not in by:
-                continue
-            lr = _pairs(by[(algo, d)])
-            ax.plot(grid, [(lr <= x).mean() for x in grid], color=f"C{i}", label=algo)
-            area = ecdf_area(lr, cfg.budget)
-            lo, hi = _bootstrap(lr, cfg.budget)
-            summary["ecdf_area"][f"{algo},d={d}"] = {"area": area, "ci95": [lo, hi]}
-            groups = {}
-            for g, fs in GROUPS.items():
-                mask = np.array([p["function"] in fs for p in by[(algo, d)]["problems"]])
-                if mask.any():
-                    groups[g] = ecdf_area(lr[mask], cfg.budget)
-            summary["groups"][f"{algo},d={d}"] = groups
-            cells = [f"{groups[g]:.3f}" if g in groups else "-" for g in GROUPS]
-            rows.append([d, algo, f"{area:.3f} [{lo:.3f}, {hi:.3f}]", *cells])
+            if (algo, d) in by:
+                lr = _pairs(by[(algo, d)])
+                ax.plot(grid, [(lr <= x).mean() for x in grid], color=f"C{i}", label=algo)
         ax.set_title(f"d = {d}, {len(cfg.functions)} functions x {len(cfg.instances)} instances")
         ax.set_xlabel("log10(evaluations / d)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("share of (problem, target) pairs")
     axes[0].legend(fontsize="small", loc="upper left")
-    outdir.mkdir(parents=True, exist_ok=True)
-    fig.savefig(outdir / "bbob.png", dpi=110)
-    headers = ["d", "algorithm", "ECDF area [95% CI]", *GROUPS]
-    text = write_table(
-        outdir / "bbob.md",
-        headers,
-        rows,
-        title=(
-            f"BBOB: runtime ECDF area (51 targets 1e2..1e-8, budget {cfg.budget} d, "
-            f"eps = {cfg.eps}, K = 4 + 3 ln d)"
-        ),
-    )
-    (outdir / "bbob_summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
-    print(text)
+    save_figure(fig, path)
+
+
+def _areas(
+    cfg: Config, by: dict, dims: list[int], algos: list[str]
+) -> tuple[list[list[Any]], dict[str, Any]]:
+    """The table rows (area with its interval, area per group) and the summary JSON."""
+    summary: dict[str, Any] = {"ecdf_area": {}, "groups": {}}
+    rows = []
+    for d in dims:
+        for algo in [a for a in algos if (a, d) in by]:
+            lr = _pairs(by[(algo, d)])
+            area = ecdf_area(lr, cfg.budget)
+            lo, hi = _area_interval(lr, cfg.budget)
+            groups = _group_areas(by[(algo, d)], lr, cfg.budget)
+            summary["ecdf_area"][f"{algo},d={d}"] = {"area": area, "ci95": [lo, hi]}
+            summary["groups"][f"{algo},d={d}"] = groups
+            cells = [f"{groups[g]:.3f}" if g in groups else "-" for g in GROUPS]
+            rows.append([d, algo, f"{area:.3f} [{lo:.3f}, {hi:.3f}]", *cells])
+    return rows, summary
+
+
+def _merge_coco(cfg: Config, results: dict[str, dict], algos: list[str], outdir: Path) -> None:
+    """Copies each run's COCO logs under ``<outdir>/coco/<algorithm>/d<dim>``; with
+    ``cfg.cocopp``, runs cocopp on them into ``<outdir>/ppdata``."""
     merged = outdir / "coco"
     for algo in algos:
         dest = merged / algo
@@ -377,3 +375,33 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
 
         folders = [str(merged / a) for a in algos if (merged / a).is_dir()]
         cocopp.main(["-o", str(outdir / "ppdata"), *folders])
+
+
+def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
+    """Writes ``bbob.png``, ``bbob.md`` and ``bbob_summary.json``; with ``cfg.cocopp``, cocopp's
+    output in ``ppdata``.
+
+    Args:
+        cfg: the config.
+        results: run id -> result of `run()`.
+        outdir: where to write.
+    """
+    if not results:
+        return
+    by = {(r["algo"], r["dim"]): r for r in results.values()}
+    dims = [d for d in cfg.dims if any(k[1] == d for k in by)]
+    algos = [a for a in cfg.algos if any(k[0] == a for k in by)]
+    _figure(cfg, by, dims, algos, outdir / "bbob.png")
+    rows, summary = _areas(cfg, by, dims, algos)
+    text = write_table(
+        outdir / "bbob.md",
+        ["d", "algorithm", "ECDF area [95% CI]", *GROUPS],
+        rows,
+        title=(
+            f"BBOB: runtime ECDF area (51 targets 1e2..1e-8, budget {cfg.budget} d, "
+            f"eps = {cfg.eps}, K = 4 + 3 ln d)"
+        ),
+    )
+    write_text(outdir / "bbob_summary.json", json.dumps(summary, indent=2))
+    print(text)
+    _merge_coco(cfg, results, algos, outdir)

@@ -22,6 +22,7 @@ import numpy as np
 
 from experiments.runner import Run
 from experiments.studies import fig2
+from experiments.studies.plotting import save_figure, write_text
 from experiments.studies.sb3_variants import ALGOS
 
 __all__ = ["Config", "report", "run", "runs"]
@@ -103,47 +104,41 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     return {"bits": int(run.params["bits"]), **fig2.run(sub, inner, writer)}
 
 
-def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
-    """Writes ``bitflip_sensitivity.md`` (per number of bits: IQM of the final return and the
-    probabilities of improvement) and ``bitflip_sensitivity.png`` (final return over the
-    optimum, per variant, against the number of bits), and prints the tables."""
-    from matplotlib.figure import Figure
-
+def _cell_text(cfg: Config, n: int, results: dict[str, dict], curves: dict[str, list]) -> str:
+    """The tables of ``n`` bits (final return IQM per variant, the claims); appends each
+    variant's IQM over the optimum, with its interval, to ``curves``. Empty without runs."""
     from experiments.studies.plotting import markdown_table
     from experiments.studies.statistics import comparison_table, interquartile_means
     from rl.envs.bitflip import optimal_return
 
-    text = (
-        f"## BitFlip sensitivity: final return (mean of the last {cfg.final_window} iterations), "
-        f"{cfg.total_timesteps} steps per run, episodes of {cfg.cycles} cycles\n"
-    )
-    curves: dict[str, list[tuple[int, float, float, float]]] = {}
-    for n in cfg.bits:
-        sub = fig2_config(cfg, n)
-        cell = {
-            rid.split(",", 1)[1]: res
-            for rid, res in results.items()
-            if rid.startswith(f"bits={n},")
-        }
-        by_variant = fig2._by_variant(sub, cell)
-        if not by_variant:
-            continue
-        optimum = optimal_return(n, sub.max_steps)
-        finals = {k: [[r["final_return"] for r in v]] for k, v in by_variant.items()}
-        iqm = interquartile_means(finals, reps=cfg.bootstrap_reps)
-        rows = []
-        for label, values in iqm.items():
-            point, low, high = values[0]
-            rows.append([label, len(by_variant[label]), f"{point:.1f} [{low:.1f}, {high:.1f}]"])
-            curves.setdefault(label, []).append((n, point / optimum, low / optimum, high / optimum))
-        text += f"\n### {n} bits, {sub.max_steps} steps (optimum {optimum:g})\n\n"
-        text += markdown_table(["variant", "seeds", "final return IQM [95% CI]"], rows)
-        comparisons = fig2.claims(sub, by_variant)
-        if comparisons:
-            headers, claim_rows = comparison_table(comparisons)
-            text += "\n" + markdown_table(headers, claim_rows)
-    outdir.mkdir(parents=True, exist_ok=True)
-    (outdir / "bitflip_sensitivity.md").write_text(text, encoding="utf-8")
+    sub = fig2_config(cfg, n)
+    prefix = f"bits={n},"
+    cell = {rid.removeprefix(prefix): res for rid, res in results.items() if rid.startswith(prefix)}
+    by_variant = fig2._by_variant(sub, cell)
+    if not by_variant:
+        return ""
+    optimum = optimal_return(n, sub.max_steps)
+    finals = {k: [[r["final_return"] for r in v]] for k, v in by_variant.items()}
+    iqm = interquartile_means(finals, reps=cfg.bootstrap_reps)
+    rows = []
+    for label, values in iqm.items():
+        point, low, high = values[0]
+        rows.append([label, len(by_variant[label]), f"{point:.1f} [{low:.1f}, {high:.1f}]"])
+        curves.setdefault(label, []).append((n, point / optimum, low / optimum, high / optimum))
+    text = f"\n### {n} bits, {sub.max_steps} steps (optimum {optimum:g})\n\n"
+    text += markdown_table(["variant", "seeds", "final return IQM [95% CI]"], rows)
+    comparisons = fig2.claims(sub, by_variant)
+    if comparisons:
+        headers, claim_rows = comparison_table(comparisons)
+        text += "\n" + markdown_table(headers, claim_rows)
+    return text
+
+
+def _figure(cfg: Config, curves: dict[str, list], path: Path) -> None:
+    """``bitflip_sensitivity.png``: each variant's final return over the optimum (IQM with its
+    interval) against the number of bits."""
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(6.5, 4.2), layout="constrained")
     ax = fig.subplots()
     for i, (label, points) in enumerate(curves.items()):
@@ -155,5 +150,20 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     ax.set_xticks(sorted(cfg.bits))
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize="x-small")
-    fig.savefig(outdir / "bitflip_sensitivity.png", dpi=110)
+    save_figure(fig, path)
+
+
+def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
+    """Writes ``bitflip_sensitivity.md`` (per number of bits: IQM of the final return and the
+    probabilities of improvement) and ``bitflip_sensitivity.png`` (final return over the
+    optimum, per variant, against the number of bits), and prints the tables."""
+    text = (
+        f"## BitFlip sensitivity: final return (mean of the last {cfg.final_window} iterations), "
+        f"{cfg.total_timesteps} steps per run, episodes of {cfg.cycles} cycles\n"
+    )
+    curves: dict[str, list[tuple[int, float, float, float]]] = {}
+    for n in cfg.bits:
+        text += _cell_text(cfg, n, results, curves)
+    write_text(outdir / "bitflip_sensitivity.md", text)
+    _figure(cfg, curves, outdir / "bitflip_sensitivity.png")
     print(text)

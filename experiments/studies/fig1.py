@@ -29,8 +29,8 @@ the paper's claims; ``fig1_summary.json`` the same numbers.
 
     python -m experiments configs/fig1.yaml --workers 2
 
-Like every study, this module reads top to bottom (config, runs, the search loop, report), which
-makes it longer than the library's modules.
+The module reads top to bottom: config, runs, the search loop, then the report (figure, tables,
+claims).
 """
 
 from __future__ import annotations
@@ -46,7 +46,13 @@ import numpy as np
 import torch
 
 from experiments.runner import Run
-from experiments.studies.plotting import format_mean_std, plot_mean_std, write_table
+from experiments.studies.plotting import (
+    format_mean_std,
+    plot_mean_std,
+    save_figure,
+    write_table,
+    write_text,
+)
 from rl.envs.toy_functions import (
     FIG1_SEEDS,
     ToyFunctions,
@@ -286,37 +292,40 @@ def _normalize(results: dict[str, dict]) -> dict[str, np.ndarray]:
     return {rid: (a - lo) / span for rid, a in arrays.items()}
 
 
-def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
-    """Writes ``fig1.png``, ``fig1.md`` and ``fig1_summary.json`` and prints the tables.
-
-    Args:
-        cfg: the config.
-        results: run id -> result of `run()` (missing runs are left out).
-        outdir: where to write.
-    """
-    from matplotlib.figure import Figure
-
-    if not results:
-        return
-    norm = _normalize(results)
-    ks = [k for k in cfg.sample_counts if any(r["K"] == k for r in results.values())]
-    algos = [a for a in cfg.algos if any(r["algo"] == a for r in results.values())]
+def _best(
+    cfg: Config, results: dict[str, dict], norm: dict[str, np.ndarray]
+) -> dict[tuple[str, int], str]:
+    """(algorithm, K) -> the run id of the hyper-parameters with the highest mean normalized
+    return at the last iteration."""
     best: dict[tuple[str, int], str] = {}
-    for algo in algos:
-        for k in ks:
+    for algo in cfg.algos:
+        for k in cfg.sample_counts:
             cands = [rid for rid, r in results.items() if r["algo"] == algo and r["K"] == k]
             if cands:
                 best[(algo, k)] = max(cands, key=lambda rid: norm[rid][-1].mean())
+    return best
+
+
+def _figure(
+    cfg: Config,
+    results: dict[str, dict],
+    norm: dict[str, np.ndarray],
+    best: dict[tuple[str, int], str],
+    ks: list[int],
+    algos: list[str],
+    path: Path,
+) -> None:
+    """``fig1.png``: row 1 the normalized return per iteration of the shown runs (one column per
+    K), rows 2-3 the KL between successive distributions on the functions ``cfg.kl_runs``."""
+    from matplotlib.figure import Figure
 
     colors = {a: f"C{i}" for i, a in enumerate(ALGOS)}
     fig = Figure(figsize=(3.6 * len(ks), 8.5), layout="constrained")
     axes = fig.subplots(3, len(ks), squeeze=False)
     for j, k in enumerate(ks):
+        shown = [(algo, best[(algo, k)]) for algo in algos if (algo, k) in best]
         ax = axes[0, j]
-        for algo in algos:
-            rid = best.get((algo, k))
-            if rid is None:
-                continue
+        for algo, rid in shown:
             curves = norm[rid].T  # [B, T+1]
             label = f"{algo} ({_hp_label(results[rid]['hp'])})"
             plot_mean_std(ax, np.arange(curves.shape[1]), curves, label=label, color=colors[algo])
@@ -326,10 +335,7 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
         ax.legend(fontsize="x-small", loc="lower right")
         for row, fn in zip((1, 2), cfg.kl_runs, strict=True):
             ax = axes[row, j]
-            for algo in algos:
-                rid = best.get((algo, k))
-                if rid is None:
-                    continue
+            for algo, rid in shown:
                 kl = np.asarray(results[rid]["kl"], dtype=float)[:, fn]
                 ax.plot(np.arange(1, kl.shape[0] + 1), kl, color=colors[algo], label=algo, lw=1)
             ax.axhline(cfg.eps, color="k", ls="--", lw=0.8, label="eps")
@@ -342,10 +348,20 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     axes[1, 0].set_ylabel("KL between successive distributions")
     axes[2, 0].set_ylabel("KL between successive distributions")
     axes[1, 0].legend(fontsize="x-small")
-    outdir.mkdir(parents=True, exist_ok=True)
-    fig.savefig(outdir / "fig1.png", dpi=110)
+    save_figure(fig, path)
 
-    finals = {(a, k): norm[rid][-1] for (a, k), rid in best.items()}
+
+def _main_table(
+    cfg: Config,
+    results: dict[str, dict],
+    finals: dict[tuple[str, int], np.ndarray],
+    best: dict[tuple[str, int], str],
+    ks: list[int],
+    algos: list[str],
+    path: Path,
+) -> str:
+    """Writes ``fig1_main.md`` (final normalized return per algorithm and K, the largest KL and
+    entropy loss, the time per update) and returns its text."""
     rows = []
     for algo in algos:
         row: list[Any] = [algo]
@@ -368,8 +384,8 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
         "max entropy loss (all hp)",
         f"ms / update (B={len(cfg.function_seeds)})",
     ]
-    text = write_table(
-        outdir / "fig1_main.md",
+    return write_table(
+        path,
         headers,
         rows,
         title=(
@@ -378,40 +394,48 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
         ),
         floatfmt=".4g",
     )
-    sweep_rows = []
-    for rid, r in results.items():
-        sweep_rows.append(
-            [
-                r["algo"],
-                r["K"],
-                _hp_label(r["hp"]),
-                format_mean_std(norm[rid][-1], ".3f"),
-                float(norm[rid].mean()),
-                r["max_kl"],
-                r["max_entropy_loss"],
-                "*" if best.get((r["algo"], r["K"])) == rid else "",
-            ]
-        )
-    sweep = write_table(
-        outdir / "fig1_sweep.md",
+
+
+def _sweep_table(
+    results: dict[str, dict],
+    norm: dict[str, np.ndarray],
+    best: dict[tuple[str, int], str],
+    path: Path,
+) -> str:
+    """Writes ``fig1_sweep.md`` (every run of the sweep, the shown ones starred) and returns its
+    text."""
+    rows = [
         [
-            "algorithm",
-            "K",
-            "hyper-parameters",
-            "final (mean ± std)",
-            "mean over iterations",
-            "max KL",
-            "max entropy loss",
-            "shown",
-        ],
-        sweep_rows,
+            r["algo"],
+            r["K"],
+            _hp_label(r["hp"]),
+            format_mean_std(norm[rid][-1], ".3f"),
+            float(norm[rid].mean()),
+            r["max_kl"],
+            r["max_entropy_loss"],
+            "*" if best.get((r["algo"], r["K"])) == rid else "",
+        ]
+        for rid, r in results.items()
+    ]
+    headers = ["algorithm", "K", "hyper-parameters", "final (mean ± std)", "mean over iterations"]
+    return write_table(
+        path,
+        [*headers, "max KL", "max entropy loss", "shown"],
+        rows,
         title="Whole sweep (normalized returns; * = shown in the figure)",
         floatfmt=".4g",
     )
-    claims, summary_claims = _claims(finals, ks)
-    text_all = text + "\n" + claims + "\n" + sweep
-    (outdir / "fig1.md").write_text(text_all, encoding="utf-8")
-    summary = {
+
+
+def _summary(
+    results: dict[str, dict],
+    finals: dict[tuple[str, int], np.ndarray],
+    best: dict[tuple[str, int], str],
+    algos: list[str],
+    claims: dict[str, Any],
+) -> dict[str, Any]:
+    """The numbers of ``fig1_summary.json``."""
+    return {
         "final_normalized_return": {
             f"{a},K={k}": {
                 "mean": float(v.mean()),
@@ -424,10 +448,51 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
         "max_entropy_loss": {
             a: max(r["max_entropy_loss"] for r in results.values() if r["algo"] == a) for a in algos
         },
-        "claims": summary_claims,
+        "claims": claims,
     }
-    (outdir / "fig1_summary.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+
+
+def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
+    """Writes ``fig1.png``, ``fig1.md`` (with ``fig1_main.md`` and ``fig1_sweep.md``, its parts)
+    and ``fig1_summary.json`` and prints the tables.
+
+    Args:
+        cfg: the config.
+        results: run id -> result of `run()` (missing runs are left out).
+        outdir: where to write.
+    """
+    if not results:
+        return
+    norm = _normalize(results)
+    ks = [k for k in cfg.sample_counts if any(r["K"] == k for r in results.values())]
+    algos = [a for a in cfg.algos if any(r["algo"] == a for r in results.values())]
+    best = _best(cfg, results, norm)
+    _figure(cfg, results, norm, best, ks, algos, outdir / "fig1.png")
+    finals = {(a, k): norm[rid][-1] for (a, k), rid in best.items()}
+    text = _main_table(cfg, results, finals, best, ks, algos, outdir / "fig1_main.md")
+    sweep = _sweep_table(results, norm, best, outdir / "fig1_sweep.md")
+    claims, summary_claims = _claims(finals, ks)
+    text_all = text + "\n" + claims + "\n" + sweep
+    write_text(outdir / "fig1.md", text_all)
+    summary = _summary(results, finals, best, algos, summary_claims)
+    write_text(outdir / "fig1_summary.json", json.dumps(summary, indent=2))
     print(text_all)
+
+
+def _paired_text(finals: dict[tuple[str, int], np.ndarray], k: int, other: str) -> str:
+    """ProjectionPS against ``other`` at K = k, function by function: the win counts (the
+    paper's figure shows means over functions; the counts say whether a difference of the means
+    holds on most functions or comes from a few) and the mean paired difference with its 95%
+    bootstrap interval over the functions."""
+    from experiments.studies.statistics import mean_interval
+
+    diff = finals[("ProjectionPS", k)] - finals[(other, k)]
+    wins, losses = int((diff > 1e-3).sum()), int((diff < -1e-3).sum())
+    mean, low, high = mean_interval(diff)
+    return (
+        f"better than {other} on {wins}, worse on {losses} of {diff.size}, "
+        f"mean difference {mean:+.3f} [{low:+.3f}, {high:+.3f}]"
+    )
 
 
 def _claims(finals: dict[tuple[str, int], np.ndarray], ks: list[int]) -> tuple[str, dict]:
@@ -441,15 +506,11 @@ def _claims(finals: dict[tuple[str, int], np.ndarray], ks: list[int]) -> tuple[s
             p, r, m = (mean[key] for key in keys)
             holds = p > r and p > m
             out[f"K={k}: ProjectionPS above REPS and MORE"] = holds
-            pairs = []
-            for other in ("REPS", "MORE"):
-                diff = finals[("ProjectionPS", k)] - finals[(other, k)]
-                wins, losses = int((diff > 1e-3).sum()), int((diff < -1e-3).sum())
-                pairs.append(f"better than {other} on {wins}, worse on {losses} of {diff.size}")
+            pairs = [_paired_text(finals, k, other) for other in ("REPS", "MORE")]
             lines.append(
                 f"- K={k}: ProjectionPS {p:.3f} vs REPS {r:.3f}, MORE {m:.3f}: "
                 f"{'holds' if holds else 'does NOT hold'} (per function, by > 0.001: "
-                f"{'; '.join(pairs)})"
+                f"{'; '.join(pairs)}; in brackets the 95% bootstrap interval over the functions)"
             )
     keys = [("ProjectionPS", 27), ("REPS", 27), ("MORE", 27)]
     if 27 in ks and all(key in mean for key in keys):

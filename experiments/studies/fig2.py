@@ -30,8 +30,8 @@ then mean +/- standard error over seeds) beside the optimal return.
 
     python -m experiments configs/fig2.yaml --workers 2
 
-Like every study, this module reads top to bottom (config, runs, training, report), which makes
-it longer than the library's modules.
+The module reads top to bottom: config, runs, training, then the report (figure, tables,
+claims).
 """
 
 from __future__ import annotations
@@ -46,14 +46,20 @@ from typing import Any
 import numpy as np
 
 from experiments.runner import Run
-from experiments.studies.plotting import write_table
+from experiments.studies.plotting import (
+    markdown_table,
+    save_figure,
+    stack_curves,
+    write_table,
+    write_text,
+)
 from experiments.studies.sb3_variants import (
     ALGOS,
-    family,
     final_value,
     history_lists,
     make_variant,
     train_variant,
+    variant,
     variant_kwargs,
 )
 
@@ -155,7 +161,7 @@ def runs(cfg: Config) -> list[Run]:
     out = []
     for seed in cfg.seeds:
         for algo in cfg.algos:
-            projections = cfg.projections if algo.endswith("-Inq") else [None]
+            projections = cfg.projections if variant(algo).bounded else [None]
             for projection in projections:
                 params = {"algo": algo, **_run_settings(cfg, algo, projection)}
                 head = f"algo={algo}" + (f",projection={projection}" if projection else "")
@@ -180,7 +186,7 @@ def _run_settings(cfg: Config, algo: str, projection: str | None) -> dict[str, A
 def algo_kwargs(cfg: Config, algo: str) -> dict[str, Any]:
     """Keyword arguments of the variant's SB3 class: ``cfg.trpo`` or ``cfg.ppo``, and
     ``ent_coef = cfg.bonus_ent_coef`` for ``PPO-BonusEnt``."""
-    base = cfg.trpo if family(algo) == "trpo" else cfg.ppo
+    base = cfg.trpo if variant(algo).base == "trpo" else cfg.ppo
     return variant_kwargs(algo, base, cfg.bonus_ent_coef)
 
 
@@ -280,11 +286,6 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     }
 
 
-def _stack(curves: list[list[float]]) -> np.ndarray:
-    n = max(len(c) for c in curves)
-    return np.array([list(c) + [math.nan] * (n - len(c)) for c in curves], dtype=float)
-
-
 def _mean_stderr(values: Any) -> tuple[np.ndarray, np.ndarray]:
     """Mean and standard error (ddof=1; 0 for one run) over axis 0, ignoring NaNs."""
     arr = np.asarray(values, dtype=float)
@@ -314,9 +315,9 @@ def claims(cfg: Config, by_variant: dict[str, list[dict]]) -> list:
     from experiments.studies.statistics import compare
 
     pairs = [
-        (variant_name(algo, p), algo.removesuffix("-Inq"))
+        (variant_name(algo, p), variant(algo).baseline)
         for algo in cfg.algos
-        if algo.endswith("-Inq")
+        if variant(algo).bounded
         for p in cfg.projections
     ]
     scores = {k: [[r["final_return"] for r in v]] for k, v in by_variant.items()}
@@ -335,8 +336,6 @@ def _diagnostics_text(by_variant: dict[str, list[dict]]) -> str:
     the policy's entropy, the entropy of the unprojected soft-max r (mean and minimum over the
     rollout's states), the logits' spread and the share of states where the projection acts,
     each the median over seeds."""
-    from experiments.studies.plotting import markdown_table
-
     rows = []
     for label, entries in by_variant.items():
         if entries[0].get("projection") is None or "entropy_unprojected_min" not in entries[0]:
@@ -374,35 +373,20 @@ def _diagnostics_text(by_variant: dict[str, list[dict]]) -> str:
     )
 
 
-def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
-    """Writes ``fig2.png`` (returns and entropies), ``fig2_claims.png`` (probabilities of
-    improvement) and ``fig2.md``, and prints the tables.
-
-    Args:
-        cfg: the config.
-        results: run id -> result of `run()` (missing runs are left out; the tables give the
-            number of seeds of each row).
-        outdir: where to write.
-    """
+def _figure(cfg: Config, by_variant: dict[str, list[dict]], path: Path) -> None:
+    """``fig2.png``: left the return per iteration (mean +/- s.e. over seeds) with the optimum,
+    right the entropy of each variant's first run (dashed: the bound, dotted: before the
+    projection)."""
     from matplotlib.figure import Figure
 
-    from experiments.studies.plotting import markdown_table
-    from experiments.studies.statistics import (
-        comparison_figure,
-        comparison_table,
-        interquartile_means,
-    )
     from rl.envs.bitflip import optimal_return
 
     optimum = optimal_return(cfg.n_bits, cfg.max_steps)
-    by_variant = _by_variant(cfg, results)
-    labels = list(by_variant)
-    colors = {label: f"C{i}" for i, label in enumerate(labels)}
+    colors = {label: f"C{i}" for i, label in enumerate(by_variant)}
     fig = Figure(figsize=(12.0, 4.4), layout="constrained")
     left, right = fig.subplots(1, 2)
-    for label in labels:
-        entries = by_variant[label]
-        mean, err = _mean_stderr(_stack([r["return"] for r in entries]))
+    for label, entries in by_variant.items():
+        mean, err = _mean_stderr(stack_curves([r["return"] for r in entries]))
         x = np.arange(1, mean.shape[0] + 1)
         left.plot(x, mean, color=colors[label], label=f"{label} (n={len(entries)})")
         left.fill_between(x, mean - err, mean + err, color=colors[label], alpha=0.2, lw=0)
@@ -422,16 +406,23 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     for ax in (left, right):
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize="x-small")
-    outdir.mkdir(parents=True, exist_ok=True)
-    fig.savefig(outdir / "fig2.png", dpi=110)
+    save_figure(fig, path)
 
+
+def _returns_table(cfg: Config, by_variant: dict[str, list[dict]], path: Path) -> str:
+    """Writes ``fig2.md``'s first table (final return IQM with its interval, mean, extremes,
+    speed per variant) and returns its text."""
+    from experiments.studies.statistics import interquartile_means
+    from rl.envs.bitflip import optimal_return
+
+    optimum = optimal_return(cfg.n_bits, cfg.max_steps)
     finals = {k: [[r["final_return"] for r in v]] for k, v in by_variant.items()}
     iqm = interquartile_means(finals, reps=cfg.bootstrap_reps)
     rows = []
-    for label in labels:
-        values = [r["final_return"] for r in by_variant[label] if not math.isnan(r["final_return"])]
+    for label, entries in by_variant.items():
+        values = [r["final_return"] for r in entries if not math.isnan(r["final_return"])]
         point, low, high = iqm[label][0]
-        speed = float(np.mean([r["steps_per_s"] for r in by_variant[label]]))
+        speed = float(np.mean([r["steps_per_s"] for r in entries]))
         rows.append(
             [
                 label,
@@ -442,16 +433,10 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
                 f"{speed:.0f}",
             ]
         )
-    text = write_table(
-        outdir / "fig2.md",
-        [
-            "variant",
-            "seeds",
-            "final return IQM [95% CI]",
-            "mean",
-            "worst / best seed",
-            "steps/s",
-        ],
+    headers = ["variant", "seeds", "final return IQM [95% CI]", "mean", "worst / best seed"]
+    return write_table(
+        path,
+        [*headers, "steps/s"],
         rows,
         title=(
             f"Fig. 2: BitFlip ({cfg.n_bits} bits, {cfg.max_steps} steps, optimum {optimum:g}); "
@@ -459,17 +444,39 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             f"{cfg.total_timesteps} steps per run"
         ),
     )
-    text += _diagnostics_text(by_variant)
+
+
+def _claims_text(cfg: Config, by_variant: dict[str, list[dict]], figure: Path) -> str:
+    """The claims table (each ``-Inq`` variant against its base), drawn into ``figure``; empty
+    when no pair has runs."""
+    from experiments.studies.statistics import comparison_figure, comparison_table
+
     comparisons = claims(cfg, by_variant)
-    if comparisons:
-        headers, claim_rows = comparison_table(comparisons)
-        text += (
-            "\nDoes the entropy bound help? Probability that a run of X ends above a run of Y, "
-            "with its 95% stratified-bootstrap interval over seeds (rliable); a claim holds when "
-            "the interval lies above 0.5.\n\n" + markdown_table(headers, claim_rows)
-        )
-        (outdir / "fig2.md").write_text(text, encoding="utf-8")
-        comparison_figure(
-            comparisons, outdir / "fig2_claims.png", f"BitFlip, {cfg.n_bits} bits: final return"
-        )
+    if not comparisons:
+        return ""
+    headers, rows = comparison_table(comparisons)
+    comparison_figure(comparisons, figure, f"BitFlip, {cfg.n_bits} bits: final return")
+    return (
+        "\nDoes the entropy bound help? Probability that a run of X ends above a run of Y, "
+        "with its 95% stratified-bootstrap interval over seeds (rliable); a claim holds when "
+        "the interval lies above 0.5.\n\n" + markdown_table(headers, rows)
+    )
+
+
+def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
+    """Writes ``fig2.png`` (returns and entropies), ``fig2_claims.png`` (probabilities of
+    improvement) and ``fig2.md``, and prints the tables.
+
+    Args:
+        cfg: the config.
+        results: run id -> result of `run()` (missing runs are left out; the tables give the
+            number of seeds of each row).
+        outdir: where to write.
+    """
+    by_variant = _by_variant(cfg, results)
+    _figure(cfg, by_variant, outdir / "fig2.png")
+    text = _returns_table(cfg, by_variant, outdir / "fig2.md")
+    text += _diagnostics_text(by_variant)
+    text += _claims_text(cfg, by_variant, outdir / "fig2_claims.png")
+    write_text(outdir / "fig2.md", text)
     print(text)

@@ -14,9 +14,10 @@ evaluated on ``eval_episodes`` further episodes (not counted as training episode
 
 One run is one (environment, algorithm, seed). The report draws ``linear_policies.png`` (the
 evaluation return against training episodes, mean and one standard deviation over seeds, one
-panel per environment) and writes ``linear_policies.md`` (final return, mean and 95% t-interval
-over seeds, per environment and algorithm, beside Mania et al.'s figures) and
-``linear_policies_summary.json``.
+panel per environment) and writes ``linear_policies.md`` (final return, mean over seeds with its
+95% bootstrap interval, per environment and algorithm, beside Mania et al.'s figures) and
+``linear_policies_summary.json``. The mean, not the IQM of the SB3 studies, is what Mania et al.
+report, so the two stay comparable.
 
     python -m experiments configs/linear_policies.yaml
 """
@@ -34,7 +35,7 @@ import numpy as np
 import torch
 
 from experiments.runner import Run
-from experiments.studies.plotting import plot_mean_std, write_table
+from experiments.studies.plotting import plot_mean_std, save_figure, write_table, write_text
 from experiments.tools.cma_es import CMAES
 from rl.search import MORE, ProjectionPS
 
@@ -241,13 +242,68 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     }
 
 
-def _t_interval(x: np.ndarray) -> tuple[float, float]:
-    """95% t-interval half-width of the mean (NaN for one value)."""
-    from scipy import stats
+def _by_env_algo(cfg: Config, results: dict[str, dict]) -> dict[tuple[str, str], list[dict]]:
+    """(env, algo) -> the results of its runs, for the pairs that have any."""
+    out: dict[tuple[str, str], list[dict]] = {}
+    for env in cfg.envs:
+        for algo in cfg.algos:
+            rs = [r for r in results.values() if r["env"] == env and r["algo"] == algo]
+            if rs:
+                out[(env, algo)] = rs
+    return out
 
-    if len(x) < 2:
-        return float(x.mean()), float("nan")
-    return float(x.mean()), float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / len(x) ** 0.5)
+
+def _figure(cfg: Config, groups: dict[tuple[str, str], list[dict]], path: Path) -> None:
+    """``linear_policies.png``: the mean policy's return against training episodes (mean +/-
+    std over seeds), one panel per environment."""
+    from matplotlib.figure import Figure
+
+    envs = list(dict.fromkeys(env for env, _ in groups))
+    fig = Figure(figsize=(4.2 * len(envs), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(envs), squeeze=False)[0]
+    for ax, env in zip(axes, envs, strict=True):
+        for i, algo in enumerate(cfg.algos):
+            rs = groups.get((env, algo))
+            if rs is None:
+                continue
+            n = min(len(r["eval_return"]) for r in rs)
+            curves = np.array([r["eval_return"][:n] for r in rs])
+            x = np.asarray(rs[0]["episodes"][:n])
+            plot_mean_std(ax, x, curves, label=f"{algo} ({len(rs)} seeds)", color=f"C{i}")
+        ax.set_title(env)
+        ax.set_xlabel("training episodes")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small")
+    axes[0].set_ylabel("return of the mean policy")
+    save_figure(fig, path)
+
+
+def _finals(
+    groups: dict[tuple[str, str], list[dict]],
+) -> tuple[list[list[Any]], dict[str, Any]]:
+    """The table rows (final return, mean with its bootstrap interval) and the summary JSON."""
+    from experiments.studies.statistics import mean_interval
+
+    rows, summary = [], {}
+    for (env, algo), rs in groups.items():
+        n = min(len(r["eval_return"]) for r in rs)
+        final = np.array([r["final_return"] for r in rs])
+        mean, low, high = mean_interval(final)
+        rows.append(
+            [
+                env,
+                algo,
+                rs[0]["d"],
+                rs[0]["K"],
+                len(rs),
+                int(rs[0]["episodes"][n - 1]),
+                f"{mean:.1f} [{low:.1f}, {high:.1f}]",
+                f"{final.min():.1f} / {final.max():.1f}",
+                MANIA.get(env, "-"),
+            ]
+        )
+        summary[f"{env},{algo}"] = {"final": final.tolist(), "mean": mean, "ci95": [low, high]}
+    return rows, summary
 
 
 def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
@@ -258,66 +314,20 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
         results: run id -> result of `run()`.
         outdir: where to write.
     """
-    from matplotlib.figure import Figure
-
     if not results:
         return
-    envs = [e for e in cfg.envs if any(r["env"] == e for r in results.values())]
-    fig = Figure(figsize=(4.2 * len(envs), 3.4), layout="constrained")
-    axes = fig.subplots(1, len(envs), squeeze=False)[0]
-    rows, summary = [], {}
-    for j, env in enumerate(envs):
-        for i, algo in enumerate(cfg.algos):
-            rs = [r for r in results.values() if r["env"] == env and r["algo"] == algo]
-            if not rs:
-                continue
-            n = min(len(r["eval_return"]) for r in rs)
-            curves = np.array([r["eval_return"][:n] for r in rs])
-            x = np.asarray(rs[0]["episodes"][:n])
-            plot_mean_std(axes[j], x, curves, label=f"{algo} ({len(rs)} seeds)", color=f"C{i}")
-            final = np.array([r["final_return"] for r in rs])
-            mean, half = _t_interval(final)
-            rows.append(
-                [
-                    env,
-                    algo,
-                    rs[0]["d"],
-                    rs[0]["K"],
-                    len(rs),
-                    int(x[-1]),
-                    f"{mean:.1f} ± {half:.1f}",
-                    f"{final.min():.1f} / {final.max():.1f}",
-                    MANIA.get(env, "-"),
-                ]
-            )
-            summary[f"{env},{algo}"] = {"final": final.tolist(), "mean": mean, "ci95": half}
-        axes[j].set_title(env)
-        axes[j].set_xlabel("training episodes")
-        axes[j].grid(True, alpha=0.3)
-        axes[j].legend(fontsize="small")
-    axes[0].set_ylabel("return of the mean policy")
-    outdir.mkdir(parents=True, exist_ok=True)
-    fig.savefig(outdir / "linear_policies.png", dpi=110)
+    groups = _by_env_algo(cfg, results)
+    _figure(cfg, groups, outdir / "linear_policies.png")
+    rows, summary = _finals(groups)
+    headers = ["env", "algorithm", "d", "K", "seeds", "episodes"]
     text = write_table(
         outdir / "linear_policies.md",
-        [
-            "env",
-            "algorithm",
-            "d",
-            "K",
-            "seeds",
-            "episodes",
-            "final return (95% CI)",
-            "min / max",
-            "Mania et al. (2018)",
-        ],
+        [*headers, "final return, mean [95% CI]", "min / max", "Mania et al. (2018)"],
         rows,
         title=(
             f"Linear policies: return of the mean policy after {cfg.iterations} iterations "
             f"(eps = {cfg.eps}, sigma0 = {cfg.sigma0}, horizon {cfg.horizon})"
         ),
     )
-    (outdir / "linear_policies_summary.json").write_text(
-        json.dumps(summary, indent=2), encoding="utf-8"
-    )
+    write_text(outdir / "linear_policies_summary.json", json.dumps(summary, indent=2))
     print(text)

@@ -1,7 +1,9 @@
-"""Shared report helpers: mean/std band line plots (PNG) and markdown tables.
+"""Shared report helpers: mean/std band line plots (PNG), markdown tables, and the atomic
+writes of both.
 
 Figures are built with ``matplotlib.figure.Figure`` (no pyplot, no global state, no display
-needed) and saved as PNG.
+needed) and saved as PNG with `save_figure()`; tables and other text with `write_text()`. Both
+replace the file atomically, so a report written beside a running study is never seen half-way.
 """
 
 from __future__ import annotations
@@ -16,14 +18,45 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from experiments.runner.files import atomic_write, atomic_write_text
+
 __all__ = [
     "format_mean_std",
     "markdown_table",
     "mean_std",
     "plot_mean_std",
     "save_band_plot",
+    "save_figure",
+    "stack_curves",
     "write_table",
+    "write_text",
 ]
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Writes a report's text file (UTF-8) atomically; parent directories are created.
+
+    Returns:
+        The path written.
+    """
+    return atomic_write_text(path, text)
+
+
+def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """Saves ``fig`` atomically, in the format of ``path``'s suffix (``.png``).
+
+    Returns:
+        The path written.
+    """
+    fmt = Path(path).suffix.lstrip(".") or "png"
+    return atomic_write(path, lambda f: fig.savefig(f, format=fmt, dpi=dpi))
+
+
+def stack_curves(curves: Sequence[Sequence[float]]) -> np.ndarray:
+    """Stacks per-run curves ``[runs][T_i]`` into ``[runs, max T_i]``, padding the shorter ones
+    with NaN (a run cut short, or one with fewer iterations)."""
+    n = max(len(c) for c in curves)
+    return np.array([list(c) + [math.nan] * (n - len(c)) for c in curves], dtype=float)
 
 
 def mean_std(curves: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -131,10 +164,7 @@ def save_band_plot(
         ax.set_title(title)
     ax.grid(True, alpha=0.3)
     ax.legend()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    return path
+    return save_figure(fig, path, dpi)
 
 
 def format_mean_std(values: Sequence[float] | np.ndarray, fmt: str = ".3g") -> str:
@@ -219,7 +249,5 @@ def write_table(
     text = markdown_table(headers, rows, floatfmt)
     if title:
         text = f"## {title}\n\n{text}"
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
+    write_text(path, text)
     return text

@@ -6,9 +6,11 @@ r"""The five SB3 variants of Sec. 7, built and trained one way for every study a
   iteration;
 * ``PPO-BonusEnt``: PPO with an entropy bonus (``ent_coef``) instead of a constraint.
 
-`make_variant()` builds the model, `train_variant()` trains it and returns the
-per-iteration record that the studies store (`history_lists()`); `train_run()` does the same
-with checkpoints, so that a long run cut off half-way continues where it stopped.
+Each variant is described by a `Variant` (its base algorithm, whether it is bounded, whether it
+has an entropy bonus); `variant()` looks one up by name. `make_variant()` builds the model,
+`train_variant()` trains it and returns the per-iteration record that the studies store
+(`history_lists()`); `train_run()` does the same with checkpoints, so that a long run cut off
+half-way continues where it stopped.
 """
 
 from __future__ import annotations
@@ -20,37 +22,75 @@ import os
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 __all__ = [
     "ALGOS",
     "CHECKPOINT_ITERATIONS",
+    "VARIANTS",
     "TrainedRun",
-    "family",
+    "Variant",
     "final_value",
     "history_lists",
     "make_variant",
     "policy_kwargs_from_config",
     "train_run",
     "train_variant",
+    "variant",
     "variant_kwargs",
 ]
 
-ALGOS: tuple[str, ...] = ("TRPO", "TRPO-Inq", "PPO", "PPO-Inq", "PPO-BonusEnt")
-"""The five variants of Sec. 7, in the paper's order."""
+
+@dataclass(frozen=True)
+class Variant:
+    """One of the five variants of Sec. 7.
+
+    Attributes:
+        name: its label, e.g. ``"PPO-Inq"``.
+        base: the base algorithm, whose keyword arguments it takes: ``"trpo"`` or ``"ppo"``.
+        bounded: whether it enforces the hard entropy bound (the ``-Inq`` variants).
+        entropy_bonus: whether it adds an entropy bonus to the loss (``PPO-BonusEnt``).
+    """
+
+    name: str
+    base: Literal["trpo", "ppo"]
+    bounded: bool = False
+    entropy_bonus: bool = False
+
+    @property
+    def baseline(self) -> str | None:
+        """The unbounded variant a bounded one is judged against (``"PPO"`` for ``"PPO-Inq"``);
+        ``None`` for the unbounded variants."""
+        return self.base.upper() if self.bounded else None
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("TRPO", "trpo"),
+        Variant("TRPO-Inq", "trpo", bounded=True),
+        Variant("PPO", "ppo"),
+        Variant("PPO-Inq", "ppo", bounded=True),
+        Variant("PPO-BonusEnt", "ppo", entropy_bonus=True),
+    )
+}
+"""Variant name -> its description, in the paper's order."""
+
+ALGOS: tuple[str, ...] = tuple(VARIANTS)
+"""The names of the five variants of Sec. 7, in the paper's order."""
 
 _ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 
 
-def family(algo: str) -> str:
-    """``"trpo"`` or ``"ppo"``: the base algorithm of a variant (whose kwargs it takes).
+def variant(algo: str) -> Variant:
+    """The description of the variant named ``algo``.
 
     Raises:
         ValueError: for a name not in `ALGOS`.
     """
-    if algo not in ALGOS:
+    if algo not in VARIANTS:
         raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
-    return "trpo" if algo.startswith("TRPO") else "ppo"
+    return VARIANTS[algo]
 
 
 def variant_kwargs(
@@ -62,9 +102,9 @@ def variant_kwargs(
     Raises:
         ValueError: for a name not in `ALGOS`.
     """
-    family(algo)
+    spec = variant(algo)
     kw = copy.deepcopy(kwargs or {})
-    if algo == "PPO-BonusEnt":
+    if spec.entropy_bonus:
         kw["ent_coef"] = bonus_ent_coef
     return kw
 
@@ -122,14 +162,17 @@ def make_variant(
 
     import rl
 
+    spec = variant(algo)
     kw = variant_kwargs(algo, kwargs, bonus_ent_coef)
     kw.pop("n_envs", None)
     kw["policy_kwargs"] = policy_kwargs_from_config(kw.get("policy_kwargs"))
-    if algo.endswith("-Inq"):
+    if spec.bounded:
         extra = copy.deepcopy(inq_kwargs or {})
         kw["policy_kwargs"].update(extra.pop("policy_kwargs", {}))
         kw.update(extra)
-    cls = {"TRPO": TRPO, "TRPO-Inq": rl.TRPOInq, "PPO": PPO, "PPO-Inq": rl.PPOInq}.get(algo, PPO)
+    classes = {("trpo", False): TRPO, ("trpo", True): rl.TRPOInq}
+    classes |= {("ppo", False): PPO, ("ppo", True): rl.PPOInq}
+    cls = classes[(spec.base, spec.bounded)]
     return cls(policy, env, seed=seed, device="cpu", verbose=0, **kw)
 
 

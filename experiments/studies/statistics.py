@@ -9,13 +9,15 @@ of the statistical precipice*, 2021); the claim "X improves on Y" holds when the
 interval of $P(X > Y)$ lies above 0.5, and "X is worse" when it lies below, given at least
 `MIN_RUNS_FOR_VERDICT` runs of each per task. The IQM is the mean of
 the middle 50% of the runs (per task; reported per task, since returns of different tasks are
-on different scales).
+on different scales). `mean_interval()` gives the plain mean of one set of values with the same
+bootstrap, for studies whose statistic is a mean (ECDF areas over problems, returns beside
+published means, paired differences).
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +31,7 @@ __all__ = [
     "comparison_figure",
     "comparison_table",
     "interquartile_means",
+    "mean_interval",
     "verdict",
 ]
 
@@ -144,29 +147,48 @@ def compare(
     return out
 
 
+def _interval(
+    runs: np.ndarray, aggregate: Callable[[np.ndarray], float], reps: int, seed: int
+) -> tuple[float, float, float]:
+    """``(point, low, high)`` of ``aggregate`` over ``runs`` ``[runs, tasks]`` with its 95%
+    stratified-bootstrap interval."""
+    from rliable import library as rly
+
+    with _seeded_bootstrap(seed):
+        point, interval = rly.get_interval_estimates(
+            {"v": runs},
+            lambda x: np.array([aggregate(x)]),
+            reps=reps,
+            random_state=np.random.RandomState(seed),
+        )
+    low, high = np.asarray(interval["v"]).reshape(2)
+    return float(point["v"][0]), float(low), float(high)
+
+
 def interquartile_means(
     scores: dict[str, Sequence[Sequence[float]]], reps: int = 2000, seed: int = 0
 ) -> dict[str, list[tuple[float, float, float]]]:
     """Per variant and task: ``(IQM, low, high)`` with a 95% bootstrap interval over runs."""
-    from rliable import library as rly
     from rliable import metrics
 
-    out: dict[str, list[tuple[float, float, float]]] = {}
-    for name, tasks in scores.items():
-        rows = []
-        for task in tasks:
-            runs = _matrix([task])
-            with _seeded_bootstrap(seed):
-                point, interval = rly.get_interval_estimates(
-                    {"v": runs},
-                    lambda x: np.array([metrics.aggregate_iqm(x)]),
-                    reps=reps,
-                    random_state=np.random.RandomState(seed),
-                )
-            low, high = np.asarray(interval["v"]).reshape(2)
-            rows.append((float(point["v"][0]), float(low), float(high)))
-        out[name] = rows
-    return out
+    return {
+        name: [_interval(_matrix([task]), metrics.aggregate_iqm, reps, seed) for task in tasks]
+        for name, tasks in scores.items()
+    }
+
+
+def mean_interval(
+    values: Sequence[float], reps: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """``(mean, low, high)`` of ``values`` (NaN dropped) with a 95% bootstrap interval (rliable's
+    stratified bootstrap with one stratum).
+
+    Raises:
+        ValueError: if no value is finite.
+    """
+    from rliable import metrics
+
+    return _interval(_matrix([values]), metrics.aggregate_mean, reps, seed)
 
 
 def comparison_table(comparisons: Sequence[Comparison]) -> tuple[list[str], list[list[str]]]:
@@ -189,6 +211,8 @@ def comparison_figure(comparisons: Sequence[Comparison], path: Path, title: str 
     """Draws each pair's probability of improvement with its interval against 0.5."""
     from matplotlib.figure import Figure
 
+    from experiments.studies.plotting import save_figure
+
     fig = Figure(figsize=(6.5, 0.45 * max(len(comparisons), 1) + 1.4), layout="constrained")
     ax = fig.subplots()
     for i, c in enumerate(comparisons):
@@ -205,5 +229,4 @@ def comparison_figure(comparisons: Sequence[Comparison], path: Path, title: str 
     ax.invert_yaxis()
     if title:
         ax.set_title(title, fontsize="small")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
