@@ -1,4 +1,5 @@
-# Appendix A: f∘g vs projected gradient vs Lagrange multipliers (experiments/appendix_a.py).
+# Appendix A: f∘g vs projected gradient vs Lagrange multipliers
+# (experiments/studies/appendix_a.py).
 # 50 problems: n = 10 actions, f(i) ~ N(0, 1), initial logits ~ N(0, 1), beta = 0.9 log n;
 # Adam, lr 0.01, 10000 iterations for (a) and (b); float64.
 experiment: appendix_a

@@ -1,4 +1,5 @@
-# Seconds-long variant of configs/appendix_a.yaml (used by tests/test_appendix_a.py).
+# Seconds-long variant of configs/appendix_a.yaml (used by
+# tests/experiments/studies/test_appendix_a.py).
 experiment: appendix_a
 runs: 4
 batch: 2

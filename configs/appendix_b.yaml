@@ -1,8 +1,8 @@
 # Appendix B of the paper (Fig. 4): TRPO, TRPO-Inq, PPO, PPO-Inq and PPO-BonusEnt on four
-# gymnasium MuJoCo v5 tasks, 11 seeds, 1M steps each (experiments/appendix_b.py).
+# gymnasium MuJoCo v5 tasks, 11 seeds, 1M steps each (experiments/studies/appendix_b.py).
 #   python -m experiments configs/appendix_b.yaml --workers N      (or --ray-address ADDR)
-# 220 runs; about 1M / 400 steps/s = 40 min each on one busy core of the 2-core dev machine,
-# so use a cluster (see README, "Cluster runs with Ray").
+# 220 runs; about 1M / 400 steps/s = 40 min each on one busy CPU core, so use a cluster (see
+# README, "Cluster runs with Ray").
 #
 # Hyper-parameters: rl-zoo3 2.9's MuJoCo settings (installed rl_zoo3/hyperparams/*.yml).
 #  trpo: trpo.yml "Ant-v4: &mujoco-defaults" (<<: *pybullet-defaults), shared by Hopper-v4,

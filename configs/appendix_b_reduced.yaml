@@ -1,5 +1,5 @@
 # Reduced budget of configs/appendix_b.yaml (same code and hyper-parameters) that finishes in
-# about 45-60 min on the 2-core dev machine with --workers 2:
+# about 45-60 min on a 2-core machine with --workers 2:
 #   nohup python -m experiments configs/appendix_b_reduced.yaml --workers 2 > /tmp/appb.log 2>&1 &
 # Measured with 2 workers on the shared machine (steps/s per worker): Hopper PPO 544 / TRPO 705,
 # Walker2d 392 / 647, HalfCheetah 396 / 460, Ant 240 / 265. 40 runs x 49152 steps (24

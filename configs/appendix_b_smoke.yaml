@@ -1,5 +1,6 @@
-# Seconds-long variant of configs/appendix_b.yaml (used by tests/test_appendix_b.py):
-# all five variants on Hopper-v5, one seed, two policy iterations of 256 steps each.
+# Seconds-long variant of configs/appendix_b.yaml (used by
+# tests/experiments/studies/test_appendix_b.py): all five variants on Hopper-v5, one seed, two
+# policy iterations of 256 steps each.
 experiment: appendix_b
 envs: [Hopper-v5]
 algos: [TRPO, TRPO-Inq, PPO, PPO-Inq, PPO-BonusEnt]

@@ -1,7 +1,7 @@
 # Appendix B at the standard MuJoCo budget: Hopper-v5 and HalfCheetah-v5, the five variants,
 # 3 seeds, 1M steps each (experiments/studies/appendix_b.py). 30 runs of 11-23 min each on one
-# core of the 2-core dev machine (about 9 worker-hours): run it in the background, and commit
-# the records in results/appendix_b_standard/runs/ as they finish, so another machine resumes.
+# CPU core (about 9 worker-hours): run it in the background, and commit the records in
+# results/appendix_b_standard/runs/ as they finish, so another machine resumes.
 #   python -m experiments configs/appendix_b_standard.yaml --workers 2
 #   python -m experiments configs/appendix_b_standard.yaml --report-only
 # The paper's full setting (4 tasks x 11 seeds) is configs/appendix_b.yaml, for a Ray cluster:

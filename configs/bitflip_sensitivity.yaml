@@ -2,7 +2,7 @@
 # five right-to-left cycles (40, 60, 80 steps), 3 seeds per cell, 100 iterations of 2048 steps;
 # the -Inq variants with the tempered soft-max (experiments/studies/bitflip_sensitivity.py).
 #   python -m experiments configs/bitflip_sensitivity.yaml --workers 2
-# 45 runs of 3-5 min each on one core of the 2-core dev machine.
+# 45 runs of 3-5 min each on one CPU core.
 experiment: bitflip_sensitivity
 bits: [4, 6, 8]
 cycles: 5

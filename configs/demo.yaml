@@ -1,4 +1,4 @@
-# Demo of the runner: random search on a quadratic (experiments/demo.py).
+# Demo of the runner: random search on a quadratic (experiments/studies/demo.py).
 #   python -m experiments configs/demo.yaml [key=value ...] [--workers N]
 experiment: demo
 dim: 5

@@ -1,4 +1,4 @@
-# Seconds-long variant of configs/demo.yaml (used by tests/test_runner.py).
+# Seconds-long variant of configs/demo.yaml (used by tests/experiments/runner/test_runner.py).
 experiment: demo
 dim: 3
 iters: 20

@@ -1,5 +1,6 @@
-# Fig. 1 of the paper (experiments/fig1.py): ProjectionPS, REPS and MORE on the 11 random smooth
-# 2-D functions, K = 27, 9, 6, 3 samples per iteration, eps = 0.1, 100 iterations, small sweep.
+# Fig. 1 of the paper (experiments/studies/fig1.py): ProjectionPS, REPS and MORE on the 11
+# random smooth 2-D functions, K = 27, 9, 6, 3 samples per iteration, eps = 0.1, 100 iterations,
+# small sweep.
 #   python -m experiments configs/fig1.yaml --workers 2
 experiment: fig1
 algos: [ProjectionPS, REPS, MORE]

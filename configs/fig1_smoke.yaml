@@ -1,4 +1,4 @@
-# Seconds-long variant of configs/fig1.yaml (used by tests/test_fig1.py).
+# Seconds-long variant of configs/fig1.yaml (used by tests/experiments/studies/test_fig1.py).
 experiment: fig1
 sample_counts: [9, 3]
 iterations: 6

@@ -1,4 +1,5 @@
-# Seconds-long variant of configs/linear_policies.yaml (tests/experiments/studies/test_linear_policies.py).
+# Seconds-long variant of configs/linear_policies.yaml (used by
+# tests/experiments/studies/test_linear_policies.py).
 experiment: linear_policies
 envs: [Swimmer-v5]
 seeds: [0]

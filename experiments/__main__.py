@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -40,18 +41,6 @@ examples:
   python -m experiments configs/demo.yaml --report-only
   python -m experiments --list
 """
-
-
-class _TqdmHandler(logging.Handler):
-    """Writes log records to stderr without breaking a tqdm progress bar."""
-
-    def emit(self, record: logging.LogRecord) -> None:
-        from tqdm import tqdm
-
-        try:
-            tqdm.write(self.format(record), file=sys.stderr)
-        except Exception:
-            self.handleError(record)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -104,24 +93,48 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _list(configs_dir: Path) -> None:
+    rows = [(name, module) for name, module in EXPERIMENTS.items()]
     print("experiments (experiments/registry.py):")
-    for name, module in EXPERIMENTS.items():
-        print(f"  {name:16s} {module}")
+    width = max(len(name) for name, _ in rows)
+    for name, module in rows:
+        print(f"  {name:{width}s}  {module}")
     paths = sorted(configs_dir.glob("*.yaml")) if configs_dir.is_dir() else []
-    if paths:
-        print(f"configs ({configs_dir}/):")
+    if not paths:
+        return
+    print(f"configs ({configs_dir}/):")
+    width = max(len(path.as_posix()) for path in paths)
     for path in paths:
         try:
             name = load_yaml(path).get("experiment", "?")
         except (ConfigError, OSError) as e:
             name = f"unreadable: {e}"
-        print(f"  {path.as_posix():32s} experiment: {name}")
+        print(f"  {path.as_posix():{width}s}  experiment: {name}")
+
+
+@contextmanager
+def _console_log() -> Iterator[None]:
+    """The runner's INFO messages on stderr, printed above the progress bar, not through it."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    logger = logging.getLogger("experiments")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    logger.addHandler(handler)
+    propagate, logger.propagate = logger.propagate, False  # a root handler would repeat them
+    try:
+        with logging_redirect_tqdm(loggers=[logger]):
+            for h in logger.handlers:  # the redirect's handler has no level of its own
+                h.setLevel(logging.INFO)
+            yield
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
 
 
 def _ray_backend(address: str | None) -> Any:
     if address is None:
         return None
-    from experiments.runner.ray import RayBackend
+    from experiments.runner import RayBackend
 
     return RayBackend(address)
 
@@ -137,8 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     from experiments.runner import (
         ExperimentFailed,
-        NoResultsError,
         OutDirBusyError,
+        OutDirError,
         run_experiment,
     )
 
@@ -153,23 +166,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     if args.ray_address is not None and args.workers != 1:
         parser.error("give --workers or --ray-address, not both")
-    logger = logging.getLogger("experiments")
-    handler = _TqdmHandler(logging.INFO)
-    handler.setFormatter(logging.Formatter("%(message)s"))
-    logger.addHandler(handler)
     try:
-        run_experiment(
-            args.config,
-            args.overrides,
-            workers=args.workers,
-            backend=_ray_backend(args.ray_address),
-            out=args.out,
-            report_only=args.report_only,
-            force=args.force,
-            quiet=args.quiet,
-            tensorboard=not args.no_tensorboard,
-        )
-    except (ConfigError, FileNotFoundError, NoResultsError, OutDirBusyError) as e:
+        with _console_log():
+            run_experiment(
+                args.config,
+                args.overrides,
+                workers=args.workers,
+                backend=_ray_backend(args.ray_address),
+                out=args.out,
+                report_only=args.report_only,
+                force=args.force,
+                quiet=args.quiet,
+                tensorboard=not args.no_tensorboard,
+            )
+    except (ConfigError, FileNotFoundError, OutDirError, OutDirBusyError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -183,8 +193,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         for run_id in e.failed:
             print(f"  {run_id}", file=sys.stderr)
         return 1
-    finally:
-        logger.removeHandler(handler)
     return 0
 
 

@@ -67,8 +67,9 @@ computed on safe operands, so inactive branches give zero, not NaN, gradients. I
 only as accurate as the triangular solves with q's Cholesky factor: for $\mathrm{cond}(A_q)$
 of 1e4 and more use float64.
 
-This module holds the closed form, the exact variant and their checks together (one constraint
-family); the exact root and its derivative correction make it longer than the others.
+The module holds one constraint family: the closed form of Sec. 3 (the step sizes $\eta_1$ of the
+mean and $\eta_2$ of the covariance, then the interpolation), its exact-boundary variant, and the
+checks of their inputs.
 """
 
 from __future__ import annotations

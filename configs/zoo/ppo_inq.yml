@@ -3,11 +3,12 @@
 # PPO, `policy` is our projected policy by class path, and the schedule is a callback.
 #   python -m rl_zoo3.train --algo ppo --env CartPole-v1 -conf configs/zoo/ppo_inq.yml \
 #       --gym-packages rl.envs -f logs
-# (experiments/zoo.py documents ZooEntropySchedule: start/end in nats, null = defaults;
+# (experiments/tools/zoo.py documents ZooEntropySchedule: start/end in nats, null = defaults;
 #  end_std_ratio for Box actions: end at a std this times the initial one in every dimension.)
 # Base hyper-parameters: rl-zoo3 2.9's hyperparams/ppo.yml (CartPole-v1 tuned; Pendulum-v1
-# tuned without use_sde, which the projected policy rejects; MuJoCo: "Ant-v4: &mujoco-defaults",
-# as in configs/appendix_b.yaml), BitFlip-v0: SB3's PPO defaults. YAML 1.1 floats: !!float 1e-3.
+# tuned, without its use_sde: the projected policy supports gSDE, but end_std_ratio needs the
+# state-independent std; MuJoCo: "Ant-v4: &mujoco-defaults", as in configs/appendix_b.yaml),
+# BitFlip-v0: SB3's PPO defaults. YAML 1.1 floats: !!float 1e-3.
 
 CartPole-v1:
   n_envs: 8

@@ -3,8 +3,9 @@
 #   python -m rl_zoo3.train --algo trpo --env Hopper-v5 -conf configs/zoo/trpo_inq.yml \
 #       --gym-packages rl.envs -f logs
 # Base hyper-parameters: rl-zoo3 2.9's hyperparams/trpo.yml (CartPole-v1; Pendulum-v1 without
-# use_sde; MuJoCo: "Ant-v4: &mujoco-defaults", HalfCheetah with target_kl 0.04, as in
-# configs/appendix_b.yaml); BitFlip-v0: sb3-contrib's TRPO defaults.
+# use_sde, since end_std_ratio needs the state-independent std; MuJoCo: "Ant-v4:
+# &mujoco-defaults", HalfCheetah with target_kl 0.04, as in configs/appendix_b.yaml); BitFlip-v0:
+# sb3-contrib's TRPO defaults.
 # Discrete actions: TRPO needs bounds strictly below log n (at log n the projected policy is
 # uniform for every parameter and the step size divides by zero); the default start 0.99 log n is.
 

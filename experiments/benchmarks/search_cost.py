@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from experiments.extras import require
 from experiments.tools.cma_es import CMAES
 from projection_layers import GaussianEntropyKLProjection
 from projection_layers.functional import gaussian_log_prob
@@ -140,6 +141,10 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--out", type=Path, default=None, help="folder for the summary table")
     args = parser.parse_args(argv)
+    try:
+        require("cma", "the search-cost benchmark (its CMA-ES column)")
+    except ModuleNotFoundError as e:
+        parser.exit(2, f"error: {e}\n")
     torch.set_num_threads(1)
     machine = (
         f"{platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, "

@@ -8,9 +8,14 @@ An experiment is a module (listed in [`EXPERIMENTS`][experiments.registry.EXPERI
 - ``runs(cfg) -> list[Run]``: the independent units of work, each with an id and a seed;
 - ``run(cfg, run, writer) -> dict``: does one run; ``writer`` is a TensorBoard ``SummaryWriter``
   for that run (or ``None``); returns a JSON-serialisable dict;
-- ``report(cfg, results, outdir)``: writes figures and tables from ``{run.id: result}``.
+- ``report(cfg, results, outdir)``: writes figures and tables from ``{run.id: result}``;
+- optionally ``RESULT_KEYS``: the keys every result of ``run`` has. A stored record whose result
+  lacks one is treated as corrupt (a warning, and the run is done again), and a ``run`` that
+  returns a result without one fails.
 
-See `run_experiment()` for the output layout, resume and changed configs.
+Runs execute on a `LocalBackend` (this process or a process pool) or on a Ray cluster with
+`RayBackend` (``from experiments.runner import RayBackend``; needs the ``ray`` extra). See
+`run_experiment()` for the output layout, resume and changed configs.
 """
 
 from experiments.runner.config import ConfigError
@@ -19,10 +24,13 @@ from experiments.runner.experiment import (
     Experiment,
     ExperimentFailed,
     NoResultsError,
+    NotAnExperimentError,
     OutDirBusyError,
+    OutDirError,
     load_experiment,
     run_experiment,
 )
+from experiments.runner.ray import RayBackend
 from experiments.runner.tasks import (
     Backend,
     LocalBackend,
@@ -42,7 +50,10 @@ __all__ = [
     "ExperimentFailed",
     "LocalBackend",
     "NoResultsError",
+    "NotAnExperimentError",
     "OutDirBusyError",
+    "OutDirError",
+    "RayBackend",
     "Run",
     "RunOutcome",
     "RunTask",

@@ -15,9 +15,6 @@ are applied to the mapping before validation by `apply_overrides()`.
 
 YAML is read with `load_yaml()` / `parse_yaml()`: PyYAML's safe loader, except that a
 repeated key is an error and ``1e-3`` is a float (plain YAML 1.1 reads it as a string).
-
-Reading and writing YAML, the type checks and the overrides share one walk over a dataclass's
-fields, so they stay in one module (which makes it longer than most).
 """
 
 from __future__ import annotations
@@ -116,10 +113,17 @@ def load_yaml(path: str | os.PathLike) -> dict[str, Any]:
         The mapping (empty for an empty file).
 
     Raises:
-        ConfigError: if the file is not valid YAML or its top level is not a mapping.
+        ConfigError: if the path is a directory, the file is not UTF-8 text or not valid YAML,
+            or its top level is not a mapping.
+        FileNotFoundError: if there is no such file.
     """
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
+    if os.path.isdir(path):
+        raise ConfigError(f"{os.fspath(path)}: is a directory, not a YAML file")
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{os.fspath(path)}: not UTF-8 text ({e})") from e
     try:
         data = parse_yaml(text)
     except ConfigError as e:

@@ -18,8 +18,9 @@ keyword gets ``<out>/checkpoints/<id>/`` to save its progress in, finds there wh
 interrupted attempt left, and continues from it; the folder is removed once the run's result
 is saved (see [`execute_task`][experiments.runner.tasks.execute_task]).
 
-Resume, the lock on the output directory and the check of a changed config are one protocol,
-kept in one module (which makes it longer than most).
+A record is reused only if it is complete: it parses, has the same seed and params, and its
+result has every key the experiment declares in ``RESULT_KEYS`` (if it declares them); anything
+else is logged as a warning and the run is done again.
 """
 
 import dataclasses
@@ -32,12 +33,14 @@ import shutil
 import sys
 import time
 import types
+from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from experiments.extras import install_hint, missing_module
 from experiments.registry import EXPERIMENTS
 from experiments.runner.config import (
     ConfigError,
@@ -48,14 +51,17 @@ from experiments.runner.config import (
     load_yaml,
     to_dict,
 )
-from experiments.runner.tasks import Backend, LocalBackend, Run, RunTask
+from experiments.runner.files import atomic_write_text
+from experiments.runner.tasks import Backend, LocalBackend, Run, RunOutcome, RunTask
 
 __all__ = [
     "ConfigChangedError",
     "Experiment",
     "ExperimentFailed",
     "NoResultsError",
+    "NotAnExperimentError",
     "OutDirBusyError",
+    "OutDirError",
     "load_experiment",
     "run_experiment",
 ]
@@ -69,6 +75,15 @@ class ConfigChangedError(ConfigError):
 
 class OutDirBusyError(RuntimeError):
     """Another runner process holds the lock of the output directory."""
+
+
+class OutDirError(ValueError):
+    """The output directory cannot be used (``--out`` names a file)."""
+
+
+class NotAnExperimentError(ConfigError, TypeError):
+    """The ``experiment`` of a config names a module that does not follow the contract of
+    [`experiments.runner`][experiments.runner]."""
 
 
 class NoResultsError(FileNotFoundError):
@@ -120,7 +135,13 @@ def _import_experiment(name: str) -> tuple[str, types.ModuleType]:
         itself = e.name is not None and (
             module_name == e.name or module_name.startswith(e.name + ".")
         )
-        if name in EXPERIMENTS or not itself:
+        if not itself:
+            raise ModuleNotFoundError(
+                f"experiment {name!r} ({module_name}) needs the module {e.name!r}: "
+                f"{install_hint(e.name or '')}",
+                name=e.name,
+            ) from e
+        if name in EXPERIMENTS:
             raise
         raise ConfigError(
             f"unknown experiment {name!r}: not in experiments.registry.EXPERIMENTS "
@@ -131,9 +152,10 @@ def _import_experiment(name: str) -> tuple[str, types.ModuleType]:
     if not (isinstance(cfg_cls, type) and dataclasses.is_dataclass(cfg_cls)):
         missing.insert(0, "Config (a dataclass)")
     if missing:
-        raise TypeError(
-            f"experiment module {module_name!r} does not define {', '.join(missing)}; "
-            "see experiments/runner.py for the contract"
+        raise NotAnExperimentError(
+            f"experiment {name!r}: module {module_name!r} does not define {', '.join(missing)}; "
+            "an experiment module defines Config, runs, run and report (see the docstring of "
+            "experiments.runner)"
         )
     return module_name, module
 
@@ -198,23 +220,18 @@ def _check_runs(runs: Any, module_name: str) -> list[Run]:
     return list(runs)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _load_result(path: Path, run: Run) -> dict | None:
-    """The stored result of ``run`` if ``path`` holds one for the same seed and params."""
+def _load_result(path: Path, run: Run, result_keys: Sequence[str] = ()) -> dict | None:
+    """The stored result of ``run`` if ``path`` holds a complete one for the same seed and
+    params (a result with every key of ``result_keys``); else ``None``, with a warning for a
+    file that exists."""
     if not path.exists():
         return None
     try:
         with open(path, encoding="utf-8") as f:
             record = json.load(f)
         result = record["result"]
+        if not isinstance(result, dict):
+            raise TypeError(f"its result is a {type(result).__name__}, not a mapping")
     except (OSError, ValueError, KeyError, TypeError) as e:
         log.warning("run %s: unreadable result file %s (%s); running it again", run.id, path, e)
         return None
@@ -227,6 +244,15 @@ def _load_result(path: Path, run: Run) -> dict | None:
             record.get("params"),
             run.seed,
             params,
+        )
+        return None
+    lacking = [k for k in result_keys if k not in result]
+    if lacking:
+        log.warning(
+            "run %s: result file %s is corrupt (its result lacks %s); running it again",
+            run.id,
+            path,
+            ", ".join(lacking),
         )
         return None
     return result
@@ -351,55 +377,31 @@ def run_experiment(
         ConfigError: bad config or override (`ConfigChangedError` if it differs from the
             one in ``out``).
         ExperimentFailed: after all runs finished, if some raised; their ids and tracebacks are
-            attached and logged, no result file is written for them and no report is made.
+            attached and logged, no result file is written for them and no report is made. Its
+            message names a module the runs could not import and the extra that installs it.
         OutDirBusyError: another runner holds ``out`` (not raised with ``report_only``).
-        NoResultsError: ``report_only`` and no result on disk.
+        OutDirError: ``out`` names a file.
+        NoResultsError: ``report_only`` and no result on disk (a missing ``out`` is left
+            missing).
+        RuntimeError: when called in a worker process that is importing the calling script
+            again (a script without an ``if __name__ == "__main__":`` guard).
         ValueError: bad ``workers``, or ``runs(cfg)`` returned bad runs.
     """
+    _refuse_in_spawned_worker()
     if backend is None:
         backend = LocalBackend(workers)
     elif workers != 1:
         raise ValueError(f"give workers or backend, not both (workers={workers!r})")
     exp = load_experiment(config, overrides)
-    cfg, module = exp.cfg, exp.module
-    runs = _check_runs(module.runs(cfg), exp.module_name)
-    out_dir = Path(out) if out is not None else exp.default_out
-    runs_dir = out_dir / "runs"
-    runs_dir.mkdir(parents=True, exist_ok=True)
-    resolved = exp.resolved()
+    runs = _check_runs(exp.module.runs(exp.cfg), exp.module_name)
+    out_dir = _out_dir(exp, out, create=not report_only)
     with _locked(out_dir, busy_ok=report_only) as owner, _log_to(out_dir / "runner.log"):
-        _check_unchanged(out_dir, resolved, force)
-        if owner:  # without the lock a .tmp file may be the other runner writing a result
-            for stale in runs_dir.glob(".*.tmp"):
-                stale.unlink()
-        else:
-            log.info(
-                "%s: another runner is using %s; reporting on its finished runs", exp.name, out_dir
-            )
-        done: dict[str, dict] = {}
-        for r in runs:
-            result = _load_result(runs_dir / f"{r.id}.json", r)
-            if result is not None:
-                done[r.id] = result
+        _check_unchanged(out_dir, exp.resolved(), force)
+        _clean_or_note_busy(exp, out_dir, owner)
+        done = _finished(exp, runs, out_dir / "runs")
         if report_only:
-            if not done:
-                raise NoResultsError(
-                    f"--report-only: no results in {runs_dir} for the runs of this config"
-                )
-            missing = [r.id for r in runs if r.id not in done]
-            if missing:
-                log.warning(
-                    "%s: report on %d of %d runs; missing: %s",
-                    exp.name,
-                    len(done),
-                    len(runs),
-                    ", ".join(missing),
-                )
-            results = {r.id: done[r.id] for r in runs if r.id in done}
-            module.report(cfg, results, out_dir)
-            log.info("%s: report written to %s", exp.name, out_dir)
-            return results
-        _atomic_write_text(out_dir / "config.yaml", dump_yaml(resolved))
+            return _report_finished(exp, runs, done, out_dir)
+        atomic_write_text(out_dir / "config.yaml", dump_yaml(exp.resolved()))
         todo = [r for r in runs if r.id not in done]
         log.info(
             "%s: %d runs, skipped %d already done, running %d on %r; out: %s",
@@ -410,57 +412,211 @@ def run_experiment(
             backend,
             out_dir,
         )
-        tasks = [
-            RunTask(
-                exp.module_name,
-                cfg,
-                r,
-                str(out_dir / "tb" / r.id) if tensorboard else None,
-                str(out_dir / "checkpoints" / r.id),
-            )
-            for r in todo
-        ]
-        by_id = {r.id: r for r in todo}
-        failed: dict[str, str] = {}
         start = time.perf_counter()
-        with _progress(len(runs), len(done), exp.name, quiet) as bar:
-            for outcome in backend.execute(tasks):
-                r = by_id[outcome.run_id]
-                if outcome.error is None and outcome.result_json is not None:
-                    result = json.loads(outcome.result_json)
-                    record = {
-                        "id": r.id,
-                        "seed": r.seed,
-                        "params": r.params,
-                        "seconds": round(outcome.seconds, 3),
-                        "result": result,
-                    }
-                    _atomic_write_text(runs_dir / f"{r.id}.json", json.dumps(record, indent=1))
-                    shutil.rmtree(out_dir / "checkpoints" / r.id, ignore_errors=True)
-                    done[r.id] = result
-                    log.debug("run %s done in %.2f s", r.id, outcome.seconds)
-                else:
-                    failed[r.id] = outcome.error or "no result and no error"
-                    log.error(
-                        "run %s failed after %.2f s:\n%s", r.id, outcome.seconds, failed[r.id]
-                    )
-                bar.update(1)
-        elapsed = time.perf_counter() - start
+        bar = _progress(len(runs), len(done), exp.name, quiet)
+        with bar:
+            failed = _execute(exp, todo, out_dir, backend, tensorboard, done, bar.update)
         if failed:
-            order = [r.id for r in runs if r.id in failed]
-            message = (
-                f"{exp.name}: {len(failed)} of {len(runs)} runs failed: {', '.join(order)} "
-                f"(tracebacks in {out_dir / 'runner.log'}); the other results are saved, rerun "
-                "the same command to retry the failed runs"
-            )
-            log.error(message)
-            results = {r.id: done[r.id] for r in runs if r.id in done}
-            raise ExperimentFailed(message, {k: failed[k] for k in order}, results)
-        log.info("%s: %d runs finished in %s", exp.name, len(todo), _duration(elapsed))
+            _raise_failed(exp, runs, failed, done, out_dir)
+        log.info(
+            "%s: %d runs finished in %s",
+            exp.name,
+            len(todo),
+            _duration(time.perf_counter() - start),
+        )
         results = {r.id: done[r.id] for r in runs}
-        module.report(cfg, results, out_dir)
-        log.info("%s: report written to %s", exp.name, out_dir)
+        _report(exp, results, out_dir)
         return results
+
+
+_GUARD_HINT = (
+    'put the code that calls run_experiment under `if __name__ == "__main__":` (worker processes '
+    "are started with spawn and import the calling script again)"
+)
+
+
+def _refuse_in_spawned_worker() -> None:
+    """A worker started with spawn imports the main script again: a script that calls
+    `run_experiment()` at top level then calls it again in every worker, which would find the
+    output directory locked and break the pool. Say so instead.
+
+    While the worker imports the script, ``sys.modules["__mp_main__"]`` is the module being
+    imported and not ``sys.modules["__main__"]``; in the parent and once a worker has started,
+    the two are the same module (or ``__mp_main__`` is absent)."""
+    importing = sys.modules.get("__mp_main__")
+    if importing is not None and importing is not sys.modules.get("__main__"):
+        raise RuntimeError(
+            "run_experiment() was called in a worker process while it imported the calling "
+            "script: " + _GUARD_HINT
+        )
+
+
+def _out_dir(exp: Experiment, out: str | os.PathLike | None, create: bool) -> Path:
+    """The output directory (``exp.default_out`` unless ``out``), with ``runs/`` created if
+    ``create``.
+
+    Raises:
+        OutDirError: if it (or ``runs/`` in it) is a file.
+        NoResultsError: if not ``create`` and it holds no ``runs/`` folder.
+    """
+    out_dir = Path(out) if out is not None else exp.default_out
+    for path in (out_dir, out_dir / "runs"):
+        if path.exists() and not path.is_dir():
+            raise OutDirError(f"output directory {path} is a file, not a directory")
+    if create:
+        (out_dir / "runs").mkdir(parents=True, exist_ok=True)
+    elif not (out_dir / "runs").is_dir():
+        raise NoResultsError(f"--report-only: nothing to report, {out_dir / 'runs'} does not exist")
+    return out_dir
+
+
+def _clean_or_note_busy(exp: Experiment, out_dir: Path, owner: bool) -> None:
+    """With the lock, removes half-written results of an interrupted runner; without it (a
+    report beside a running study) leaves them, since they may be the other runner writing."""
+    if owner:
+        for stale in (out_dir / "runs").glob(".*.tmp"):
+            stale.unlink()
+    else:
+        log.info(
+            "%s: another runner is using %s; reporting on its finished runs", exp.name, out_dir
+        )
+
+
+def _finished(exp: Experiment, runs: list[Run], runs_dir: Path) -> dict[str, dict]:
+    """Run id -> stored result, for the runs whose record is complete and current."""
+    keys = _result_keys(exp)
+    done: dict[str, dict] = {}
+    for r in runs:
+        result = _load_result(runs_dir / f"{r.id}.json", r, keys)
+        if result is not None:
+            done[r.id] = result
+    return done
+
+
+def _result_keys(exp: Experiment) -> tuple[str, ...]:
+    """The keys every result of the experiment has (its optional ``RESULT_KEYS``)."""
+    return tuple(getattr(exp.module, "RESULT_KEYS", ()))
+
+
+def _report_finished(
+    exp: Experiment, runs: list[Run], done: dict[str, dict], out_dir: Path
+) -> dict[str, dict]:
+    """``report_only``: the report on the runs finished so far (a warning lists the others)."""
+    if not done:
+        raise NoResultsError(
+            f"--report-only: no results in {out_dir / 'runs'} for the runs of this config"
+        )
+    missing = [r.id for r in runs if r.id not in done]
+    if missing:
+        log.warning(
+            "%s: report on %d of %d runs; missing: %s",
+            exp.name,
+            len(done),
+            len(runs),
+            ", ".join(missing),
+        )
+    results = {r.id: done[r.id] for r in runs if r.id in done}
+    _report(exp, results, out_dir)
+    return results
+
+
+def _report(exp: Experiment, results: dict[str, dict], out_dir: Path) -> None:
+    exp.module.report(exp.cfg, results, out_dir)
+    log.info("%s: report written to %s", exp.name, out_dir)
+
+
+def _execute(
+    exp: Experiment,
+    todo: list[Run],
+    out_dir: Path,
+    backend: Backend,
+    tensorboard: bool,
+    done: dict[str, dict],
+    advance: Any,
+) -> dict[str, str]:
+    """Executes ``todo`` on ``backend``, saving each result as it arrives (into ``done`` too)
+    and calling ``advance(1)`` per run; returns run id -> error of the runs that failed."""
+    tasks = [
+        RunTask(
+            exp.module_name,
+            exp.cfg,
+            r,
+            str(out_dir / "tb" / r.id) if tensorboard else None,
+            str(out_dir / "checkpoints" / r.id),
+        )
+        for r in todo
+    ]
+    by_id = {r.id: r for r in todo}
+    keys = _result_keys(exp)
+    failed: dict[str, str] = {}
+    for outcome in backend.execute(tasks):
+        r = by_id[outcome.run_id]
+        error = _outcome_error(outcome, keys)
+        if error is None:
+            done[r.id] = _save_record(r, outcome, out_dir)
+            log.debug("run %s done in %.2f s", r.id, outcome.seconds)
+        else:
+            failed[r.id] = error
+            log.error("run %s failed after %.2f s:\n%s", r.id, outcome.seconds, error)
+        advance(1)
+    return failed
+
+
+def _outcome_error(outcome: RunOutcome, result_keys: Sequence[str]) -> str | None:
+    """Why an outcome is a failure (its traceback, or the result keys it lacks), else ``None``."""
+    if outcome.error is not None:
+        return outcome.error
+    if outcome.result_json is None:
+        return "no result and no error"
+    lacking = [k for k in result_keys if k not in json.loads(outcome.result_json)]
+    if lacking:
+        return f"run() returned a result without the keys {', '.join(lacking)} (RESULT_KEYS)"
+    return None
+
+
+def _save_record(r: Run, outcome: RunOutcome, out_dir: Path) -> dict:
+    """Writes the run's record atomically, drops its checkpoint, and returns its result."""
+    result = json.loads(outcome.result_json or "null")
+    record = {
+        "id": r.id,
+        "seed": r.seed,
+        "params": r.params,
+        "seconds": round(outcome.seconds, 3),
+        "result": result,
+    }
+    atomic_write_text(out_dir / "runs" / f"{r.id}.json", json.dumps(record, indent=1))
+    shutil.rmtree(out_dir / "checkpoints" / r.id, ignore_errors=True)
+    return result
+
+
+def _failure_causes(errors: Sequence[str]) -> list[str]:
+    """What the failed runs' tracebacks have in common that a user can fix: a module they could
+    not import (and the extra that installs it), a worker pool that broke."""
+    causes = []
+    missing = Counter(m for m in map(missing_module, errors) if m is not None)
+    for module, count in missing.items():
+        causes.append(f"{count} of them could not import {module!r}: {install_hint(module)}")
+    broken = sum("BrokenProcessPool" in e for e in errors)
+    if broken:
+        causes.append(
+            f"{broken} of them lost their worker process; if a script started this, " + _GUARD_HINT
+        )
+    return causes
+
+
+def _raise_failed(
+    exp: Experiment, runs: list[Run], failed: dict[str, str], done: dict[str, dict], out_dir: Path
+) -> None:
+    order = [r.id for r in runs if r.id in failed]
+    causes = "".join(f"; {c}" for c in _failure_causes([failed[k] for k in order]))
+    message = (
+        f"{exp.name}: {len(failed)} of {len(runs)} runs failed: {', '.join(order)} "
+        f"(tracebacks in {out_dir / 'runner.log'}){causes}; the other results are saved, rerun "
+        "the same command to retry the failed runs"
+    )
+    log.error(message)
+    results = {r.id: done[r.id] for r in runs if r.id in done}
+    raise ExperimentFailed(message, {k: failed[k] for k in order}, results)
 
 
 def _duration(seconds: float) -> str:

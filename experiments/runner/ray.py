@@ -28,6 +28,8 @@ from the project's venv) nothing is needed; for a remote cluster pass
 or install the package on the nodes.
 
     python -m experiments configs/appendix_b.yaml --ray-address 10.0.0.1:6379
+    from experiments.runner import RayBackend, run_experiment
+
     run_experiment("configs/appendix_b.yaml", backend=RayBackend("10.0.0.1:6379"))
 """
 
@@ -46,6 +48,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from experiments.extras import require
 from experiments.runner.tasks import RunOutcome, RunTask, execute_task
 
 __all__ = ["WORKING_DIR_EXCLUDES", "RayBackend"]
@@ -122,6 +125,7 @@ class RayBackend:
 
     Raises:
         ValueError: for ``num_cpus <= 0``.
+        ModuleNotFoundError: if Ray is not installed (the ``ray`` extra).
     """
 
     def __init__(
@@ -135,6 +139,7 @@ class RayBackend:
     ) -> None:
         if not isinstance(num_cpus, int | float) or isinstance(num_cpus, bool) or num_cpus <= 0:
             raise ValueError(f"num_cpus must be a number > 0, got {num_cpus!r}")
+        require("ray", "RayBackend")
         self.address = address
         self.num_cpus = float(num_cpus)
         self.runtime_env = dict(runtime_env) if runtime_env is not None else None
@@ -172,16 +177,13 @@ class RayBackend:
             an import error on the node) yields an outcome with that error.
 
         Raises:
-            ImportError: if ``ray`` is not installed (``pip install "ray>=2.9"``).
+            ModuleNotFoundError: if ``ray`` is not installed (the ``ray`` extra).
         """
         if not tasks:
             return
-        try:
-            import ray
-        except ImportError as e:
-            raise ImportError(
-                'RayBackend needs Ray: pip install "ray>=2.9" (or the project\'s "ray" extra)'
-            ) from e
+        require("ray", "RayBackend")
+        import ray
+
         started = self._init(ray)
         remote = ray.remote(num_cpus=self.num_cpus, max_retries=0)(_run_on_worker)
         if self.runtime_env is not None and not started:

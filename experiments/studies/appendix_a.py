@@ -296,6 +296,10 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     return {"steps": steps, "beta": cfg.beta, "problems": problems}
 
 
+RESULT_KEYS: tuple[str, ...] = ("problems", "steps")
+"""The keys of a result that the report reads (a record without one is rerun)."""
+
+
 def _example_figure(cfg: Config, res: dict[str, Any], steps: list[int], path: Path) -> None:
     fig = Figure(figsize=(11.0, 4.0), layout="constrained")
     ax_obj, ax_kl = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)

@@ -75,6 +75,7 @@ from experiments.studies.plotting import (
 )
 from experiments.studies.sb3_variants import (
     ALGOS,
+    check_base_kwargs,
     final_value,
     history_lists,
     make_variant,
@@ -182,6 +183,9 @@ class Config:
         if self.final_window < 1:
             raise ValueError(f"final_window must be >= 1, got {self.final_window}")
         for name in ("trpo", "ppo"):
+            check_base_kwargs(name, getattr(self, name), name)
+            for env, overrides in getattr(self, f"{name}_env").items():
+                check_base_kwargs(name, overrides, f"{name}_env.{env}")
             n_envs = getattr(self, name).get("n_envs", 1)
             if not isinstance(n_envs, int) or n_envs < 1:
                 raise ValueError(f"{name}.n_envs must be an int >= 1, got {n_envs!r}")
@@ -274,6 +278,19 @@ def make_model(cfg: Config, env_id: str, algo: str, venv: Any, seed: int) -> Any
         bonus_ent_coef=cfg.bonus_ent_coef,
         inq_kwargs={"entropy_end": end},
     )
+
+
+RESULT_KEYS: tuple[str, ...] = (
+    "env",
+    "algo",
+    "timesteps",
+    "return",
+    "entropy",
+    "min_entropy",
+    "final_return",
+    "steps_per_s",
+)
+"""The keys of a result that the report reads (a record without one is rerun)."""
 
 
 _HISTORY_KEYS = (

@@ -272,6 +272,10 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     return {"algo": algo, "dim": d, "budget": cfg.budget * d, "problems": records}
 
 
+RESULT_KEYS: tuple[str, ...] = ("algo", "dim", "problems")
+"""The keys of a result that the report reads (a record without one is rerun)."""
+
+
 def _pairs(result: dict[str, Any]) -> np.ndarray:
     """log10(runtime / d) per (problem, target) ``[P, 51]``, inf where never reached."""
     d = result["dim"]

@@ -88,6 +88,10 @@ def fig2_config(cfg: Config, n_bits: int) -> fig2.Config:
     )
 
 
+RESULT_KEYS: tuple[str, ...] = ("bits", *fig2.RESULT_KEYS)
+"""The keys of a result that the report reads (a record without one is rerun)."""
+
+
 def runs(cfg: Config) -> list[Run]:
     """The Fig. 2 runs of every number of bits, ids prefixed with ``bits=N,``."""
     out = []

@@ -95,6 +95,10 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     return {"sigma": sigma, "best_f": curve, "final_f": curve[-1]}
 
 
+RESULT_KEYS: tuple[str, ...] = ("sigma", "best_f", "final_f")
+"""The keys of a result that the report reads (a record without one is rerun)."""
+
+
 def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     """Writes ``demo.png`` (best f per iteration, mean +/- std over seeds) and ``demo.md``.
 

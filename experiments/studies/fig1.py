@@ -246,6 +246,19 @@ def search_trace(
     )
 
 
+RESULT_KEYS: tuple[str, ...] = (
+    "algo",
+    "K",
+    "hp",
+    "returns",
+    "kl",
+    "max_kl",
+    "max_entropy_loss",
+    "seconds_per_update",
+)
+"""The keys of a result that the report reads (a record without one is rerun)."""
+
+
 def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     """Runs one algorithm with one K and hyper-parameter setting on all functions.
 

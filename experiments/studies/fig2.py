@@ -55,6 +55,7 @@ from experiments.studies.plotting import (
 )
 from experiments.studies.sb3_variants import (
     ALGOS,
+    check_base_kwargs,
     final_value,
     history_lists,
     make_variant,
@@ -138,6 +139,8 @@ class Config:
             raise ValueError(
                 f"entropy_end_iteration must be >= 1, got {self.entropy_end_iteration}"
             )
+        check_base_kwargs("trpo", self.trpo, "trpo")
+        check_base_kwargs("ppo", self.ppo, "ppo")
         bad = [p for p in self.projections if p not in PROJECTIONS]
         if not self.projections or bad:
             raise ValueError(
@@ -232,6 +235,21 @@ def make_model(cfg: Config, algo: str, seed: int, projection: str | None = None)
         bonus_ent_coef=cfg.bonus_ent_coef,
         inq_kwargs=inq_kwargs(cfg, projection or cfg.projections[0]),
     )
+
+
+RESULT_KEYS: tuple[str, ...] = (
+    "algo",
+    "projection",
+    "seed",
+    "timesteps",
+    "return",
+    "entropy",
+    "entropy_unprojected",
+    "min_entropy",
+    "final_return",
+    "steps_per_s",
+)
+"""The keys of a result that the report reads (a record without one is rerun)."""
 
 
 _HISTORY_KEYS = (

@@ -242,6 +242,10 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     }
 
 
+RESULT_KEYS: tuple[str, ...] = ("env", "algo", "d", "K", "episodes", "eval_return", "final_return")
+"""The keys of a result that the report reads (a record without one is rerun)."""
+
+
 def _by_env_algo(cfg: Config, results: dict[str, dict]) -> dict[tuple[str, str], list[dict]]:
     """(env, algo) -> the results of its runs, for the pairs that have any."""
     out: dict[tuple[str, str], list[dict]] = {}

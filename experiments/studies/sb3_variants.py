@@ -16,6 +16,8 @@ half-way continues where it stopped.
 from __future__ import annotations
 
 import copy
+import functools
+import inspect
 import json
 import math
 import os
@@ -30,6 +32,7 @@ __all__ = [
     "VARIANTS",
     "TrainedRun",
     "Variant",
+    "check_base_kwargs",
     "final_value",
     "history_lists",
     "make_variant",
@@ -107,6 +110,57 @@ def variant_kwargs(
     if spec.entropy_bonus:
         kw["ent_coef"] = bonus_ent_coef
     return kw
+
+
+_SET_BY_MAKE_VARIANT = frozenset({"self", "policy", "env", "seed", "device", "verbose"})
+
+
+@functools.cache
+def _allowed_kwargs(base: str) -> tuple[frozenset[str], frozenset[str]]:
+    """The keyword arguments a config may give the base class of ``base`` (its constructor's,
+    less what `make_variant()` sets, plus ``n_envs``) and its policy (``ActorCriticPolicy``'s,
+    less the spaces and the schedule that SB3 passes)."""
+    from sb3_contrib import TRPO
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    cls = TRPO if base == "trpo" else PPO
+    names = set(inspect.signature(cls.__init__).parameters) - _SET_BY_MAKE_VARIANT
+    names = (names - {"_init_setup_model"}) | {"n_envs"}
+    policy = set(inspect.signature(ActorCriticPolicy.__init__).parameters)
+    policy -= {"self", "observation_space", "action_space", "lr_schedule"}
+    return frozenset(names), frozenset(policy)
+
+
+def check_base_kwargs(base: str, kwargs: dict[str, Any], where: str) -> None:
+    """Checks the keys of a config's keyword arguments for a base algorithm before any run
+    starts, so that a typo (``n_stepz``) fails at once instead of in every run.
+
+    Args:
+        base: ``"trpo"`` or ``"ppo"``.
+        kwargs: the keyword arguments, possibly with ``policy_kwargs``.
+        where: the config key they come from, for the message (e.g. ``"trpo"``).
+
+    Raises:
+        ValueError: naming the unknown key and the allowed ones.
+    """
+    allowed, policy_allowed = _allowed_kwargs(base)
+    cls = "sb3_contrib.TRPO" if base == "trpo" else "stable_baselines3.PPO"
+    for key in kwargs:
+        if key not in allowed:
+            raise ValueError(
+                f"{where}.{key} is not a keyword argument of {cls}; allowed: "
+                f"{', '.join(sorted(allowed))}"
+            )
+    policy_kwargs = kwargs.get("policy_kwargs") or {}
+    if not isinstance(policy_kwargs, dict):
+        raise ValueError(f"{where}.policy_kwargs must be a mapping, got {policy_kwargs!r}")
+    for key in policy_kwargs:
+        if key not in policy_allowed:
+            raise ValueError(
+                f"{where}.policy_kwargs.{key} is not a keyword argument of SB3's "
+                f"ActorCriticPolicy; allowed: {', '.join(sorted(policy_allowed))}"
+            )
 
 
 def policy_kwargs_from_config(raw: dict[str, Any] | None) -> dict[str, Any]:

@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from experiments.extras import require
+
 
 class CMAES:
     """CMA-ES with population size ``popsize`` from ``N(mean, sigma^2 I)``.
@@ -25,9 +27,11 @@ class CMAES:
 
     Raises:
         ValueError: on a non-positive sigma or a popsize below 2.
+        ModuleNotFoundError: if pycma is not installed (the ``bbob`` or ``peers`` extra).
     """
 
     def __init__(self, mean: np.ndarray, sigma: float, popsize: int, seed: int) -> None:
+        require("cma", "CMA-ES (experiments.tools.cma_es)")
         import cma
 
         if not sigma > 0:

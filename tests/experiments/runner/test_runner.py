@@ -367,7 +367,12 @@ def test_cli_help_and_list(capsys):
         assert word in text
     assert "tensorboard --logdir" in text and "runs/<id>.json" in text
     assert main(["--list"]) == 0
-    assert "demo             experiments.studies.demo" in capsys.readouterr().out
+    listing = capsys.readouterr().out
+    assert "experiments.studies.demo" in listing
+    experiments, configs = listing.split("configs (")
+    for block, marker in ((experiments, "experiments.studies."), (configs, "experiment: ")):
+        rows = [line for line in block.splitlines() if marker in line]
+        assert len(rows) >= 8 and len({line.index(marker) for line in rows}) == 1  # aligned
     assert main([str(DEMO_SMOKE), "dimm=3", "--out", "unused"]) == 2
     assert "unknown override key 'dimm'" in capsys.readouterr().err
 
