@@ -397,15 +397,12 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     algos = [a for a in cfg.algos if any(k[0] == a for k in by)]
     _figure(cfg, by, dims, algos, outdir / "bbob.png")
     rows, summary = _areas(cfg, by, dims, algos)
-    text = write_table(
-        outdir / "bbob.md",
-        ["d", "algorithm", "ECDF area [95% CI]", *GROUPS],
-        rows,
-        title=(
-            f"BBOB: runtime ECDF area (51 targets 1e2..1e-8, budget {cfg.budget} d, "
-            f"eps = {cfg.eps}, K = 4 + 3 ln d)"
-        ),
+    title = (
+        f"BBOB: runtime ECDF area (51 targets 1e2..1e-8, budget {cfg.budget} d, "
+        f"eps = {cfg.eps}, K = 4 + 3 ln d)"
     )
+    headers = ["d", "algorithm", "ECDF area [95% CI]", *GROUPS]
+    text = write_table(outdir / "bbob.md", headers, rows, title=title)
     write_text(outdir / "bbob_summary.json", json.dumps(summary, indent=2))
     print(text)
     _merge_coco(cfg, results, algos, outdir)

@@ -315,12 +315,13 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
 
     Args:
         cfg: the config.
-        results: run id -> result of `run()`.
+        results: run id -> result of `run()`; nothing is written when no run of ``cfg.envs``
+            and ``cfg.algos`` has one.
         outdir: where to write.
     """
-    if not results:
-        return
     groups = _by_env_algo(cfg, results)
+    if not groups:
+        return
     _figure(cfg, groups, outdir / "linear_policies.png")
     rows, summary = _finals(groups)
     headers = ["env", "algorithm", "d", "K", "seeds", "episodes"]

@@ -21,6 +21,7 @@ from experiments.runner import (
 from experiments.runner.config import ConfigError
 from experiments.runner.files import atomic_write, atomic_write_text
 from tests import ROOT
+from tests.experiments.runner.test_runner import INDEXED_RUNS
 
 DEMO_SMOKE = ROOT / "configs" / "demo_smoke.yaml"
 FIG2_SMOKE = ROOT / "configs" / "fig2_smoke.yaml"
@@ -81,18 +82,10 @@ def test_a_result_that_is_not_a_mapping_is_rerun(tmp_path):
     assert run_experiment(DEMO_SMOKE, tensorboard=False, out=out) == first
 
 
-LACKING = """
-    from dataclasses import dataclass
-    from experiments.runner import Run
-
+LACKING = (
+    INDEXED_RUNS.format(n=2)
+    + """
     RESULT_KEYS = ("score",)
-
-    @dataclass
-    class Config:
-        n: int = 2
-
-    def runs(cfg):
-        return [Run.make(i, i=i) for i in range(cfg.n)]
 
     def run(cfg, run, writer):
         return {"score": 1.0} if run.seed == 0 else {"scor": 1.0}
@@ -100,6 +93,7 @@ LACKING = """
     def report(cfg, results, outdir):
         pass
 """
+)
 
 
 def test_a_run_whose_result_lacks_a_declared_key_fails(tmp_path, write_module):
@@ -166,17 +160,9 @@ def test_report_lines_are_printed_once(tmp_path, capsys):
     assert capsys.readouterr().err.count("report written to") == 1
 
 
-MISSING_EXTRA = """
-    from dataclasses import dataclass
-    from experiments.runner import Run
-
-    @dataclass
-    class Config:
-        n: int = 3
-
-    def runs(cfg):
-        return [Run.make(i, i=i) for i in range(cfg.n)]
-
+MISSING_EXTRA = (
+    INDEXED_RUNS.format(n=3)
+    + """
     def run(cfg, run, writer):
         if run.seed == 2:
             import not_a_module_of_this_project  # noqa: F401
@@ -185,6 +171,7 @@ MISSING_EXTRA = """
     def report(cfg, results, outdir):
         pass
 """
+)
 
 
 def test_the_summary_names_a_missing_module_and_its_extra(tmp_path, write_module, capsys):
