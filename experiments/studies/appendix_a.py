@@ -38,7 +38,7 @@ from matplotlib.figure import Figure
 from torch import Tensor
 
 from experiments.runner import Run
-from experiments.studies.plotting import format_mean_std, write_table
+from experiments.studies.plotting import format_mean_std, save_figure, write_table
 from projection_layers import SoftmaxEntropyProjection
 
 __all__ = ["METHODS", "Config", "lagrangian_solution", "report", "run", "runs"]
@@ -296,6 +296,10 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     return {"steps": steps, "beta": cfg.beta, "problems": problems}
 
 
+RESULT_KEYS: tuple[str, ...] = ("problems", "steps")
+"""The keys of a result that the report reads (a record without one is rerun)."""
+
+
 def _example_figure(cfg: Config, res: dict[str, Any], steps: list[int], path: Path) -> None:
     fig = Figure(figsize=(11.0, 4.0), layout="constrained")
     ax_obj, ax_kl = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
@@ -321,7 +325,7 @@ def _example_figure(cfg: Config, res: dict[str, Any], steps: list[int], path: Pa
     for ax in (ax_obj, ax_kl):
         ax.set_xlim(left=0)
         ax.grid(True, alpha=0.3)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)
 
 
 def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
@@ -392,4 +396,4 @@ def _kl_figure(res: list[dict[str, Any]], steps: list[int], path: Path) -> None:
     ax.set_title(f"KL to the Lagrangian optimum: median, 10-90 % of {len(res)} problems")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path, dpi=120)

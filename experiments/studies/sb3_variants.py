@@ -6,51 +6,94 @@ r"""The five SB3 variants of Sec. 7, built and trained one way for every study a
   iteration;
 * ``PPO-BonusEnt``: PPO with an entropy bonus (``ent_coef``) instead of a constraint.
 
-`make_variant()` builds the model, `train_variant()` trains it and returns the
-per-iteration record that the studies store (`history_lists()`); `train_run()` does the same
-with checkpoints, so that a long run cut off half-way continues where it stopped.
+Each variant is described by a `Variant` (its base algorithm, whether it is bounded, whether it
+has an entropy bonus); `variant()` looks one up by name. `make_variant()` builds the model,
+`train_variant()` trains it and returns the per-iteration record that the studies store
+(`history_lists()`); `train_run()` does the same with checkpoints, so that a long run cut off
+half-way continues where it stopped.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
+import inspect
 import json
 import math
 import os
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 __all__ = [
     "ALGOS",
     "CHECKPOINT_ITERATIONS",
+    "VARIANTS",
     "TrainedRun",
-    "family",
+    "Variant",
+    "check_base_kwargs",
     "final_value",
     "history_lists",
     "make_variant",
     "policy_kwargs_from_config",
     "train_run",
     "train_variant",
+    "variant",
     "variant_kwargs",
 ]
 
-ALGOS: tuple[str, ...] = ("TRPO", "TRPO-Inq", "PPO", "PPO-Inq", "PPO-BonusEnt")
-"""The five variants of Sec. 7, in the paper's order."""
+
+@dataclass(frozen=True)
+class Variant:
+    """One of the five variants of Sec. 7.
+
+    Attributes:
+        name: its label, e.g. ``"PPO-Inq"``.
+        base: the base algorithm, whose keyword arguments it takes: ``"trpo"`` or ``"ppo"``.
+        bounded: whether it enforces the hard entropy bound (the ``-Inq`` variants).
+        entropy_bonus: whether it adds an entropy bonus to the loss (``PPO-BonusEnt``).
+    """
+
+    name: str
+    base: Literal["trpo", "ppo"]
+    bounded: bool = False
+    entropy_bonus: bool = False
+
+    @property
+    def baseline(self) -> str | None:
+        """The unbounded variant a bounded one is judged against (``"PPO"`` for ``"PPO-Inq"``);
+        ``None`` for the unbounded variants."""
+        return self.base.upper() if self.bounded else None
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("TRPO", "trpo"),
+        Variant("TRPO-Inq", "trpo", bounded=True),
+        Variant("PPO", "ppo"),
+        Variant("PPO-Inq", "ppo", bounded=True),
+        Variant("PPO-BonusEnt", "ppo", entropy_bonus=True),
+    )
+}
+"""Variant name -> its description, in the paper's order."""
+
+ALGOS: tuple[str, ...] = tuple(VARIANTS)
+"""The names of the five variants of Sec. 7, in the paper's order."""
 
 _ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 
 
-def family(algo: str) -> str:
-    """``"trpo"`` or ``"ppo"``: the base algorithm of a variant (whose kwargs it takes).
+def variant(algo: str) -> Variant:
+    """The description of the variant named ``algo``.
 
     Raises:
         ValueError: for a name not in `ALGOS`.
     """
-    if algo not in ALGOS:
+    if algo not in VARIANTS:
         raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
-    return "trpo" if algo.startswith("TRPO") else "ppo"
+    return VARIANTS[algo]
 
 
 def variant_kwargs(
@@ -62,11 +105,62 @@ def variant_kwargs(
     Raises:
         ValueError: for a name not in `ALGOS`.
     """
-    family(algo)
+    spec = variant(algo)
     kw = copy.deepcopy(kwargs or {})
-    if algo == "PPO-BonusEnt":
+    if spec.entropy_bonus:
         kw["ent_coef"] = bonus_ent_coef
     return kw
+
+
+_SET_BY_MAKE_VARIANT = frozenset({"self", "policy", "env", "seed", "device", "verbose"})
+
+
+@functools.cache
+def _allowed_kwargs(base: str) -> tuple[frozenset[str], frozenset[str]]:
+    """The keyword arguments a config may give the base class of ``base`` (its constructor's,
+    less what `make_variant()` sets, plus ``n_envs``) and its policy (``ActorCriticPolicy``'s,
+    less the spaces and the schedule that SB3 passes)."""
+    from sb3_contrib import TRPO
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    cls = TRPO if base == "trpo" else PPO
+    names = set(inspect.signature(cls.__init__).parameters) - _SET_BY_MAKE_VARIANT
+    names = (names - {"_init_setup_model"}) | {"n_envs"}
+    policy = set(inspect.signature(ActorCriticPolicy.__init__).parameters)
+    policy -= {"self", "observation_space", "action_space", "lr_schedule"}
+    return frozenset(names), frozenset(policy)
+
+
+def check_base_kwargs(base: str, kwargs: dict[str, Any], where: str) -> None:
+    """Checks the keys of a config's keyword arguments for a base algorithm before any run
+    starts, so that a typo (``n_stepz``) fails at once instead of in every run.
+
+    Args:
+        base: ``"trpo"`` or ``"ppo"``.
+        kwargs: the keyword arguments, possibly with ``policy_kwargs``.
+        where: the config key they come from, for the message (e.g. ``"trpo"``).
+
+    Raises:
+        ValueError: naming the unknown key and the allowed ones.
+    """
+    allowed, policy_allowed = _allowed_kwargs(base)
+    cls = "sb3_contrib.TRPO" if base == "trpo" else "stable_baselines3.PPO"
+    for key in kwargs:
+        if key not in allowed:
+            raise ValueError(
+                f"{where}.{key} is not a keyword argument of {cls}; allowed: "
+                f"{', '.join(sorted(allowed))}"
+            )
+    policy_kwargs = kwargs.get("policy_kwargs") or {}
+    if not isinstance(policy_kwargs, dict):
+        raise ValueError(f"{where}.policy_kwargs must be a mapping, got {policy_kwargs!r}")
+    for key in policy_kwargs:
+        if key not in policy_allowed:
+            raise ValueError(
+                f"{where}.policy_kwargs.{key} is not a keyword argument of SB3's "
+                f"ActorCriticPolicy; allowed: {', '.join(sorted(policy_allowed))}"
+            )
 
 
 def policy_kwargs_from_config(raw: dict[str, Any] | None) -> dict[str, Any]:
@@ -122,14 +216,17 @@ def make_variant(
 
     import rl
 
+    spec = variant(algo)
     kw = variant_kwargs(algo, kwargs, bonus_ent_coef)
     kw.pop("n_envs", None)
     kw["policy_kwargs"] = policy_kwargs_from_config(kw.get("policy_kwargs"))
-    if algo.endswith("-Inq"):
+    if spec.bounded:
         extra = copy.deepcopy(inq_kwargs or {})
         kw["policy_kwargs"].update(extra.pop("policy_kwargs", {}))
         kw.update(extra)
-    cls = {"TRPO": TRPO, "TRPO-Inq": rl.TRPOInq, "PPO": PPO, "PPO-Inq": rl.PPOInq}.get(algo, PPO)
+    classes = {("trpo", False): TRPO, ("trpo", True): rl.TRPOInq}
+    classes |= {("ppo", False): PPO, ("ppo", True): rl.PPOInq}
+    cls = classes[(spec.base, spec.bounded)]
     return cls(policy, env, seed=seed, device="cpu", verbose=0, **kw)
 
 
