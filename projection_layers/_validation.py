@@ -76,6 +76,10 @@ def check_eps_beta(eps: float | Tensor, beta: float | Tensor) -> None:
         raise ValueError(f"beta must be < eps (allowed range [0, eps)), got beta={beta}, eps={eps}")
 
 
+def _first_bad(t: Tensor, ok: Tensor) -> list[float]:
+    return t[~ok].flatten()[:3].tolist()
+
+
 def check_cholesky_diagonal(name: str, diag: Tensor) -> None:
     """Raise ``ValueError`` if a Cholesky diagonal (or a std) is not positive and finite."""
     if not _can_inspect(diag) or diag.numel() == 0:
@@ -84,11 +88,114 @@ def check_cholesky_diagonal(name: str, diag: Tensor) -> None:
     lo, hi = torch.aminmax(diag.detach())
     if lo.item() > 0 and hi.item() < math.inf:
         return
-    bad = diag[~((diag > 0) & torch.isfinite(diag))].flatten()[:3].tolist()
     raise ValueError(
         f"{name} must have a positive, finite diagonal (allowed range (0, inf)); "
-        f"found entries such as {bad}"
+        f"found entries such as {_first_bad(diag, (diag > 0) & torch.isfinite(diag))}"
     )
+
+
+def condition_limit(dtype: torch.dtype) -> float:
+    r"""The largest condition number `resolution()` the full-covariance KL layers accept:
+    $1/\sqrt{u}$ of the dtype (2.9e3 in float32, 6.7e7 in float64). A solve with $A_q$ is off
+    by about that many ulps, so beyond it a KL is not resolved to the $\sqrt u$ slack of
+    `rounding_slack()`."""
+    return 1.0 / math.sqrt(torch.finfo(dtype).eps)
+
+
+def resolution(tril: Tensor, mean: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    r"""How many ulps a solve with lower-triangular ``tril`` $= A$ ``[..., d, d]`` can lose.
+
+    Returns:
+        ``(kappa, rho)``, each ``[...]``: Skeel's condition number
+        $\kappa = \|\,|A^{-1}|\,|A|\,\|_\infty$ (1 for a diagonal A, and unchanged by
+        scaling A's rows, which costs no accuracy), and
+        $\rho = \|\,|A^{-1}|\,|\mu|\,\|_\infty$ for ``mean`` $= \mu$ ``[..., d]``
+        (zeros without it): an ulp of every coordinate of $\mu$ moves $A^{-1}\mu$ by up to
+        $\rho$ ulps.
+    """
+    eye = torch.eye(tril.shape[-1], dtype=tril.dtype, device=tril.device).expand_as(tril)
+    inv = torch.linalg.solve_triangular(tril, eye, upper=False).abs()
+    kappa = (inv @ tril.abs()).sum(-1).amax(-1)
+    if mean is None:
+        return kappa, torch.zeros_like(kappa)
+    return kappa, (inv @ mean.abs().unsqueeze(-1)).squeeze(-1).amax(-1)
+
+
+def check_scale_tril(
+    name: str, tril: Tensor, mean: Tensor | None = None, conditioning: bool = True
+) -> None:
+    r"""Raise ``ValueError`` unless ``tril [..., d, d]`` is lower-triangular with a positive, finite
+    diagonal and, with ``conditioning``, both numbers of `resolution()` (with q's ``mean``) are at
+    most `condition_limit()` of the dtype.
+
+    One host synchronisation per call; skipped where `check_positive()` skips."""
+    if not _can_inspect(tril) or tril.numel() == 0:
+        return
+    t = tril.detach()
+    diag = torch.diagonal(t, dim1=-2, dim2=-1)
+    lo, hi = torch.aminmax(diag)
+    stats = [lo, hi, torch.triu(t, 1).abs().amax()]
+    if conditioning:
+        kappa, rho = resolution(t, None if mean is None else mean.detach().to(t.dtype))
+        stats += [kappa.amax(), rho.amax()]
+    stats = torch.stack(stats).tolist()
+    if not (stats[0] > 0 and stats[1] < math.inf):
+        check_cholesky_diagonal(name, diag)
+    if not stats[2] == 0:
+        raise ValueError(
+            f"{name} must be lower-triangular (a Cholesky factor, zeros above the diagonal); "
+            f"found entries up to {stats[2]:.3g} in magnitude above it"
+        )
+    if not conditioning:
+        return
+    limit = condition_limit(t.dtype)
+    hint = " (use float64)" if t.dtype != torch.float64 else ""
+    if not stats[3] <= limit:
+        raise ValueError(
+            f"{name} is too ill-conditioned for {t.dtype}: its condition number "
+            f"|| |A_q^-1| |A_q| ||_inf = {stats[3]:.3g} exceeds {limit:.3g} (1/sqrt of the dtype's "
+            f"eps; allowed range [1, {limit:.3g}]), beyond which a KL is not resolved{hint}"
+        )
+    if not stats[4] <= limit:
+        raise ValueError(
+            f"q_mean is too far from 0 relative to {name} for {t.dtype}: "
+            f"|| |A_q^-1| |q_mean| ||_inf = {stats[4]:.3g} exceeds {limit:.3g} (allowed range "
+            f"[0, {limit:.3g}]): one ulp of q_mean is more than sqrt(eps) of q's std, so the "
+            f"projected mean cannot be placed within the bound{hint}"
+        )
+
+
+def log_std_range(dtype: torch.dtype) -> tuple[float, float]:
+    """``(log tiny, log max)`` of a floating dtype: log-stds whose ``exp`` is a positive, normal,
+    finite number."""
+    info = torch.finfo(dtype)
+    return math.log(info.tiny), math.log(info.max)
+
+
+def check_log_std(name: str, log_std: Tensor) -> None:
+    """Raise ``ValueError`` if a projected log-std (or log Cholesky diagonal) lies outside
+    `log_std_range()`, where ``exp`` under- or overflows. NaN passes (NaN in, NaN out)."""
+    if not _can_inspect(log_std) or log_std.numel() == 0:
+        return
+    lo, hi = torch.aminmax(log_std.detach())
+    low, high = log_std_range(log_std.dtype)
+    lo_v, hi_v = torch.stack([lo, hi]).tolist()
+    if lo_v < low or hi_v > high:
+        raise ValueError(
+            f"{name} gives log-stds (or log Cholesky diagonals) in [{lo_v:.4g}, {hi_v:.4g}] "
+            "after the projection; "
+            f"{log_std.dtype} represents a positive finite std only for log-stds in "
+            f"[{low:.4g}, {high:.4g}] (use float64 or rescale)"
+        )
+
+
+def check_finite_bound(name: str, value: float | Tensor) -> None:
+    """Raise ``ValueError`` if a bound is NaN or infinite."""
+    if isinstance(value, Tensor):
+        if _can_inspect(value) and not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{name} must be finite (allowed range (-inf, inf)), got {value}")
+    elif not math.isfinite(value):
+        raise ValueError(f"{name} must be finite (allowed range (-inf, inf)), got {value}")
 
 
 def check_last_dim(name: str, t: Tensor, d: int, trailing: int = 1) -> None:

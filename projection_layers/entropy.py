@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._validation import as_bound, rounding_slack
+from ._validation import as_bound, check_finite_bound, check_log_std, rounding_slack
 from .gaussian import gaussian_entropy, gaussian_entropy_diag, gaussian_entropy_log_std
 
 
@@ -60,11 +60,16 @@ def entropy_projection_diag(
         The std ``[..., d]``: $\sigma_i = \exp(\max(\lambda_i, \lambda_i - h(\lambda,c)/d))$.
 
     Raises:
-        ValueError: if ``lam`` has no last dimension of size >= 1.
+        ValueError: if ``lam`` has no last dimension of size >= 1, ``min_entropy`` is not
+            finite, or a projected log-std lies outside the range whose ``exp`` is a positive,
+            finite number of the dtype (`log_std_range()`, [-87.3, 88.7] in float32).
     """
     if lam.dim() < 1 or lam.shape[-1] < 1:
         raise ValueError(f"lam must have shape [..., d] with d >= 1, got {tuple(lam.shape)}")
-    return projected_log_std(lam, min_entropy, equality).exp()
+    check_finite_bound("min_entropy", min_entropy)
+    log_std = projected_log_std(lam, min_entropy, equality)
+    check_log_std("lam", log_std)
+    return log_std.exp()
 
 
 def entropy_projection(
@@ -84,13 +89,17 @@ def entropy_projection(
         $A_{ii} = \exp(\max(\lambda_i, \lambda_i - h(\lambda, c)/d))$.
 
     Raises:
-        ValueError: if ``tril_param`` is not ``[..., d, d]``.
+        ValueError: if ``tril_param`` is not ``[..., d, d]``, ``min_entropy`` is not finite, or
+            a projected log-diagonal lies outside `log_std_range()` (as in
+            `entropy_projection_diag()`).
     """
     if tril_param.dim() < 2 or tril_param.shape[-1] != tril_param.shape[-2]:
         raise ValueError(f"tril_param must have shape [..., d, d], got {tuple(tril_param.shape)}")
+    check_finite_bound("min_entropy", min_entropy)
     lam = torch.diagonal(tril_param, dim1=-2, dim2=-1)
-    diag = projected_log_std(lam, min_entropy, equality).exp()
-    return torch.tril(tril_param, -1) + torch.diag_embed(diag)
+    log_diag = projected_log_std(lam, min_entropy, equality)
+    check_log_std("tril_param", log_diag)
+    return torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
 
 
 def entropy_feasible(

@@ -82,6 +82,28 @@ def gaussian_log_prob(x: Tensor, mean: Tensor, scale_tril: Tensor) -> Tensor:
     return -0.5 * z.square().sum(-2) - log_det - 0.5 * d * LOG_2PI
 
 
+def wide_dtype(dtype: torch.dtype) -> torch.dtype:
+    """float64 for float32 (and narrower) inputs: the dtype of the mean part (see `mean_part()`)."""
+    return torch.promote_types(dtype, torch.float64)
+
+
+def mean_part(diff_white: Tensor) -> Tensor:
+    r"""$m_q = \tfrac12\|z\|^2$ from the whitened mean offset $z = A_q^{-1}(\mu - \mu_q)$
+    ``[..., d]``, ``[...]``.
+
+    Its callers form z in `wide_dtype()` from the inputs cast first: the difference of two
+    float32 means is then exact, and $m_q$ neither overflows nor loses the digits of an offset
+    of many $\sigma_q$ far from $\mu_q$.
+    """
+    return 0.5 * diff_white.square().sum(-1)
+
+
+def mean_part_log_std(mean: Tensor, q_mean: Tensor, q_log_std: Tensor) -> Tensor:
+    """`mean_part()` of a diagonal q given by its log-std, in `wide_dtype()`."""
+    wide = wide_dtype(mean.dtype)
+    return mean_part((mean.to(wide) - q_mean.to(wide)) * torch.exp(-q_log_std.to(wide)))
+
+
 def whitened_kl_parts(
     mean: Tensor, scale_tril: Tensor, log_diag: Tensor, q_mean: Tensor, q_scale_tril: Tensor
 ) -> tuple[torch.Size, Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -89,16 +111,18 @@ def whitened_kl_parts(
 
     Returns:
         ``(batch, q_tril, M, m, r, e)``: the broadcast batch shape, ``q_scale_tril`` expanded to it,
-        $M = A_q^{-1}A$ ``[*batch, d, d]`` and the three parts ``[*batch]``.
+        $M = A_q^{-1}A$ ``[*batch, d, d]`` and the three parts ``[*batch]``, m in
+        `wide_dtype()` (see `mean_part()`).
     """
     d = mean.shape[-1]
     batch = torch.broadcast_shapes(
         mean.shape[:-1], q_mean.shape[:-1], scale_tril.shape[:-2], q_scale_tril.shape[:-2]
     )
     q_tril = q_scale_tril.expand(*batch, d, d)
-    diff = (mean - q_mean).expand(*batch, d)
-    z = torch.linalg.solve_triangular(q_tril, diff.unsqueeze(-1), upper=False)
-    m = 0.5 * z.square().sum((-2, -1))
+    wide = wide_dtype(mean.dtype)
+    diff = (mean.to(wide) - q_mean.to(wide)).expand(*batch, d)
+    z = torch.linalg.solve_triangular(q_tril.to(wide), diff.unsqueeze(-1), upper=False)
+    m = mean_part(z.squeeze(-1))
     rel = torch.linalg.solve_triangular(q_tril, scale_tril.expand(*batch, d, d), upper=False)
     r = 0.5 * (rel.square().sum((-2, -1)) - d)
     q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log().sum(-1)
@@ -122,7 +146,7 @@ def kl_parts(
     """
     log_diag = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log()
     _, _, _, m, r, e = whitened_kl_parts(mean, scale_tril, log_diag, q_mean, q_scale_tril)
-    return m, r, e
+    return m.to(r.dtype), r, e
 
 
 def kl_parts_log_std(
@@ -132,17 +156,22 @@ def kl_parts_log_std(
 
     With $\rho_i = \log\sigma_i - \log\sigma_{q,i}$:
     $r_q = \tfrac12\sum_i (e^{2\rho_i} - 1)$ (with ``expm1``, accurate near q) and
-    $e_q = -\sum_i\rho_i$; no ``exp`` of a log-std, so nothing overflows.
+    $e_q = -\sum_i\rho_i$; no ``exp`` of a log-std, so nothing overflows; $m_q$ as
+    `mean_part_log_std()`, returned in the input dtype.
 
     Returns:
         ``(m, r, e)``, each ``[...]``.
     """
-    rho = log_std - q_log_std
-    m = 0.5 * ((mean - q_mean) * torch.exp(-q_log_std)).square().sum(-1)
-    r = 0.5 * torch.expm1(2.0 * rho).sum(-1)
-    e = -rho.sum(-1)
+    m = mean_part_log_std(mean, q_mean, q_log_std).to(mean.dtype)
+    r, e = cov_parts_log_std(log_std, q_log_std)
     shape = torch.broadcast_shapes(m.shape, r.shape)
     return m.expand(shape), r.expand(shape), e.expand(shape)
+
+
+def cov_parts_log_std(log_std: Tensor, q_log_std: Tensor) -> tuple[Tensor, Tensor]:
+    """The parts $(r_q, e_q)$ of `kl_parts_log_std()`, ``[...]`` each."""
+    rho = log_std - q_log_std
+    return 0.5 * torch.expm1(2.0 * rho).sum(-1), -rho.sum(-1)
 
 
 def kl_parts_diag(

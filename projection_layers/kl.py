@@ -87,12 +87,22 @@ from ._validation import (
     check_cholesky_diagonal,
     check_eps_beta,
     check_last_dim,
+    check_log_std,
     check_positive,
+    check_scale_tril,
+    condition_limit,
     covariance_kind,
+    resolution,
     rounding_slack,
 )
 from .entropy import entropy_loss_shift
-from .gaussian import kl_parts_log_std, whitened_kl_parts
+from .gaussian import (
+    cov_parts_log_std,
+    kl_parts_log_std,
+    mean_part_log_std,
+    whitened_kl_parts,
+    wide_dtype,
+)
 
 Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
 """``(m, r, e, eps, active) -> eta2``: the covariance's share of the KL budget."""
@@ -118,15 +128,35 @@ def _eta2_kl(m: Tensor, r: Tensor, e: Tensor, eps: Tensor, active: Tensor) -> Te
 
 
 def _shrink_mean(
-    mean: Tensor, q_mean: Tensor, m: Tensor, cov_kl: Tensor, eps: Tensor, move: Tensor
+    mean: Tensor, q_mean: Tensor, m_wide: Tensor, cov_kl: Tensor, eps: Tensor, move: Tensor
 ) -> Tensor:
     r"""Step 2: $\mu' = \mu_q + \eta_1(\mu - \mu_q)$ with $\eta_1 = \sqrt{t_1/m}$,
-    $t_1 = \epsilon - (r' + e')$, where ``move``; the mean is kept elsewhere."""
-    t1 = eps - cov_kl
-    m_safe = torch.where(move, m, torch.ones_like(m))
-    ratio = (t1 / m_safe).clamp(torch.finfo(m.dtype).tiny, 1.0)
-    eta1 = torch.where(move, ratio.sqrt(), torch.ones_like(m))
-    return q_mean + eta1.unsqueeze(-1) * (mean - q_mean)
+    $t_1 = \epsilon - (r' + e')$, where ``move``; the mean is kept elsewhere.
+
+    The step is taken in the dtype of ``m_wide`` (`wide_dtype()`) and rounded towards $\mu_q$
+    (`_round_towards()`), so that no coordinate of $\mu' - \mu_q$ exceeds the step: for a
+    diagonal q the mean part is then at most $\eta_1^2 m = t_1$ even where an ulp of
+    $\mu_q$ is a sizeable share of $\sigma_q$.
+    """
+    wide = m_wide.dtype
+    t1 = (eps - cov_kl).to(wide)
+    m_safe = torch.where(move, m_wide, torch.ones_like(m_wide))
+    ratio = (t1 / m_safe).clamp(torch.finfo(wide).tiny, 1.0)
+    eta1 = torch.where(move, ratio.sqrt(), torch.ones_like(m_wide))
+    step = eta1.unsqueeze(-1) * (mean.to(wide) - q_mean.to(wide))
+    moved = (q_mean.to(wide) + step).to(mean.dtype)
+    return _round_towards(moved, q_mean, step)
+
+
+def _round_towards(value: Tensor, origin: Tensor, step: Tensor) -> Tensor:
+    """``value``, the rounding of ``origin + step``, moved one ulp towards ``origin`` in the
+    coordinates where it overshoots ``step`` (compared in ``step``'s wider dtype, where the
+    difference of two narrower numbers is exact); the nudge carries no gradient."""
+    with torch.no_grad():
+        origin = origin.expand_as(value)
+        over = (value.to(step.dtype) - origin.to(step.dtype)).abs() > step.abs()
+        nudge = torch.where(over, torch.nextafter(value, origin) - value, torch.zeros_like(value))
+    return value + nudge
 
 
 def _interpolate_log_std(
@@ -311,11 +341,13 @@ def _dampen_diag(
     $\eta^*$ with $c(\eta^*) = \epsilon - m$, $\lambda_j =
     \sigma_j^2/\sigma_{q,j}^2$ (see the module docstring).
     """
-    m, r, e = kl_parts_log_std(mean, log_std, q_mean, q_log_std)
+    m_wide = mean_part_log_std(mean, q_mean, q_log_std)
+    m = m_wide.to(log_std.dtype)
+    r, e = cov_parts_log_std(log_std, q_log_std)
     active = (m + r + e) > eps
     eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
     new_log_std = _interpolate_log_std(log_std, q_log_std, eta2, active)
-    _, r2, e2 = kl_parts_log_std(mean, new_log_std, q_mean, q_log_std)
+    r2, e2 = cov_parts_log_std(new_log_std, q_log_std)
     cov_kl = r2 + e2
     move = active & (m > eps - cov_kl)
     if exact:
@@ -329,7 +361,7 @@ def _dampen_diag(
             rho, q_log_std, target, log_eta, log_gamma, dlog, dc, inside
         )
         new_log_std = torch.where(inside.unsqueeze(-1), exact_log_std, new_log_std)
-    return _shrink_mean(mean, q_mean, m, cov_kl, eps, move), new_log_std.exp()
+    return _shrink_mean(mean, q_mean, m_wide, cov_kl, eps, move), new_log_std.exp()
 
 
 def _dampen_full(
@@ -351,9 +383,10 @@ def _dampen_full(
     diagonal), from two triangular solves.
     """
     d = mean.shape[-1]
-    batch, q_tril, rel, m, r, e = whitened_kl_parts(
+    batch, q_tril, rel, m_wide, r, e = whitened_kl_parts(
         mean, scale_tril, log_diag, q_mean, q_scale_tril
     )
+    m = m_wide.to(r.dtype)
     active = (m + r + e) > eps
     eta2 = eta2_rule(m, r, e, eps, active).clamp(0.0, 1.0)
     # safe operand: sqrt'(0) is infinite, and 0 * inf poisons the gradient of inactive elements
@@ -367,6 +400,8 @@ def _dampen_full(
             # of ~eps * sigma_max, which float32 cannot afford for ill-conditioned M
             wide = torch.promote_types(mean.dtype, torch.float64)
             rel64, c1, t64, eta64 = (t.detach().to(wide) for t in (rel, r + e, target, eta2_s))
+            # NaN rows (NaN in, NaN out: they are not active) must not make the SVD fail
+            rel64 = torch.nan_to_num(rel64, nan=0.0)
             log_lam = 2.0 * torch.linalg.svdvals(rel64).clamp_min(torch.finfo(wide).tiny).log()
             c_p, _, _ = _cov_terms(eta64.log(), torch.log1p(-eta64), _eigen(log_lam, c1))
             inside = active & (c_p <= t64)
@@ -393,7 +428,7 @@ def _dampen_full(
         inner = inner + delta[..., None, None] * dl_deta
     new_tril = torch.where(active[..., None, None], q_tril @ inner, scale_tril.expand(*batch, d, d))
     move = active & ~inside & (m > eps - cov_kl)
-    new_mean = _shrink_mean(mean.expand(*batch, d), q_mean, m, cov_kl, eps, move)
+    new_mean = _shrink_mean(mean.expand(*batch, d), q_mean, m_wide, cov_kl, eps, move)
     return new_mean, new_tril
 
 
@@ -411,7 +446,7 @@ def _check_inputs(
     if diagonal:
         check_cholesky_diagonal(_Q_STD, q_scale_tril)
     else:
-        check_cholesky_diagonal("q_scale_tril", torch.diagonal(q_scale_tril, dim1=-2, dim2=-1))
+        check_scale_tril("q_scale_tril", q_scale_tril, q_mean)
     return diagonal
 
 
@@ -437,6 +472,7 @@ def _project(
     if beta is not None:
         q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
         log_diag = lam + entropy_loss_shift(lam, q_log_diag, beta).unsqueeze(-1)
+    check_log_std("tril_param", log_diag)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
     return _dampen_full(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps, rule, exact)
 
@@ -523,9 +559,10 @@ def entropy_kl_inverse(q_mean: Tensor, q_scale_tril: Tensor) -> tuple[Tensor, Te
     """
     diagonal = covariance_kind(q_mean, q_scale_tril)
     q_diag = q_scale_tril if diagonal else torch.diagonal(q_scale_tril, dim1=-2, dim2=-1)
-    check_cholesky_diagonal("q_scale_tril", q_diag)
     if diagonal:
+        check_cholesky_diagonal(_Q_STD, q_diag)
         return q_mean.clone(), q_scale_tril.log()
+    check_scale_tril("q_scale_tril", q_scale_tril, conditioning=False)
     return q_mean.clone(), torch.tril(q_scale_tril, -1) + torch.diag_embed(q_diag.log())
 
 
@@ -541,6 +578,11 @@ def kl_feasible(
     r"""Whether $\mathrm{KL}(\pi\|q) \le \epsilon$ (Eq. 2) and, if ``beta`` is given,
     $\mathcal H(q) - \mathcal H(\pi) \le \beta$ (Eq. 3) hold up to rounding.
 
+    Conservative: the parts are computed in float64 from the given tensors, and the slack is the
+    rounding of the inputs' dtype. False where the answer cannot be certified: a NaN anywhere in a
+    row, a factor that is not lower-triangular, or $\kappa(A_q)$ beyond the float64 limit
+    (`condition_limit()`), where not even float64 resolves the KL.
+
     Args:
         mean: mean of pi ``[..., d]``.
         scale_tril: its Cholesky factor ``[..., d, d]``, or its std ``[..., d]`` when
@@ -555,14 +597,22 @@ def kl_feasible(
     Returns:
         A bool tensor of the broadcast batch shape.
     """
+    wide = wide_dtype(mean.dtype)
+    args = [t.to(wide) for t in (mean, scale_tril, q_mean, q_scale_tril)]
     if covariance_kind(q_mean, q_scale_tril):
-        m, r, e = kl_parts_log_std(mean, scale_tril.log(), q_mean, q_scale_tril.log())
+        m, r, e = kl_parts_log_std(args[0], args[1].log(), args[2], args[3].log())
+        trusted = torch.ones_like(m, dtype=torch.bool)
     else:
-        log_diag = torch.diagonal(scale_tril, dim1=-2, dim2=-1).log()
-        _, _, _, m, r, e = whitened_kl_parts(mean, scale_tril, log_diag, q_mean, q_scale_tril)
+        log_diag = torch.diagonal(args[1], dim1=-2, dim2=-1).log()
+        batch, q_tril, _, m, r, e = whitened_kl_parts(*args[:2], log_diag, *args[2:])
+        lower = (torch.triu(args[1], 1) == 0).all((-2, -1)) & (torch.triu(q_tril, 1) == 0).all(
+            (-2, -1)
+        )
+        trusted = lower & (resolution(q_tril)[0] <= condition_limit(wide))
     eps_t = as_bound(eps, m)
-    ok = m + r + e <= eps_t + rounding_slack(m, eps_t, atol)
+    slack = rounding_slack(mean, eps_t, atol)  # the rounding of the output's dtype
+    ok = trusted & (m + r + e <= eps_t + slack)
     if beta is not None:
         beta_t = as_bound(beta, e)
-        ok = ok & (e <= beta_t + rounding_slack(e, beta_t, atol))
+        ok = ok & (e <= beta_t + rounding_slack(mean, beta_t, atol))
     return ok

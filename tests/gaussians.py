@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch.distributions import Independent, MultivariateNormal, Normal, kl_divergence
 
+from projection_layers._validation import condition_limit, resolution
+
 
 def random_tril(gen: torch.Generator, batch, d, dtype, log_scale=1.0, off=0.5):
     """A lower Cholesky factor with log-diagonal ~ N(0, log_scale^2) and N(0, off^2 / d) below.
@@ -60,3 +62,13 @@ def mean_condition(q_mean, q_factor, diagonal):
     """``max |mu_q| / min sigma_q`` (see :func:`kl_tol`)."""
     q_diag = q_factor if diagonal else torch.diagonal(q_factor, dim1=-2, dim2=-1)
     return float(q_mean.abs().max().clamp_min(1.0) / q_diag.min())
+
+
+def q_in_domain(q_mean, q_factor, diagonal):
+    """Whether q lies in the full-covariance layers' domain (any diagonal q does): both numbers
+    of ``resolution()`` at most ``condition_limit()`` of the dtype."""
+    if diagonal:
+        return True
+    kappa, rho = resolution(q_factor.double(), q_mean.double())
+    limit = condition_limit(q_factor.dtype)
+    return bool((kappa <= limit).all() and (rho <= limit).all())

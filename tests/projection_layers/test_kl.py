@@ -13,6 +13,7 @@ from tests.gaussians import (
     cov_condition,
     kl_tol,
     mean_condition,
+    q_in_domain,
     random_tril,
     random_tril_param,
     reference_kl,
@@ -69,6 +70,11 @@ def test_bounds_hold_for_random_batches(
     mean_p, tril_p, q_mean, q_cov = _inputs(
         gen, 12, d, dtype, diagonal, mean_scale, param_scale, q_log_scale
     )
+    if not q_in_domain(q_mean, q_cov, diagonal):
+        # outside the stated domain (the KL is not resolved in this dtype): a clear error
+        with pytest.raises(ValueError, match="ill-conditioned|too far"):
+            PF.entropy_kl_projection(mean_p, tril_p, q_mean, q_cov, eps, beta)
+        return
     mean, cov = PF.entropy_kl_projection(mean_p, tril_p, q_mean, q_cov, eps, beta)
     assert mean.dtype == dtype and cov.dtype == dtype
     assert cov.shape == q_cov.shape
@@ -79,7 +85,7 @@ def test_bounds_hold_for_random_batches(
 
 def test_thousands_of_random_batches_both_dtypes():
     gen = torch.Generator().manual_seed(1234)
-    checked = 0
+    checked = refused = 0
     for it in range(400):
         d = int(torch.randint(1, 51, (1,), generator=gen))
         dtype = (torch.float32, torch.float64)[it % 2]
@@ -87,10 +93,15 @@ def test_thousands_of_random_batches_both_dtypes():
         eps = float(torch.empty(1).uniform_(0.01, 1.0, generator=gen))
         beta = eps * float(torch.rand(1, generator=gen)) * 0.99
         args = _inputs(gen, 8, d, dtype, diagonal, 3.0, 2.0, 1.0)
+        if not q_in_domain(args[2], args[3], diagonal):
+            with pytest.raises(ValueError, match="ill-conditioned|too far"):
+                PF.entropy_kl_projection(*args, eps, beta)
+            refused += 8
+            continue
         mean, cov = PF.entropy_kl_projection(*args, eps, beta)
         _check_bounds(mean, cov, args[2], args[3], eps, beta, diagonal, dtype)
         checked += 8
-    assert checked == 3200
+    assert checked + refused == 3200 and checked >= 2800, (checked, refused)
 
 
 @pytest.mark.parametrize("diagonal", [True, False])
@@ -162,7 +173,9 @@ def test_feasible_inputs_come_back_unchanged(d, seed, diagonal, dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_inverse_round_trips(diagonal, dtype):
     gen = torch.Generator().manual_seed(3)
-    _, _, q_mean, q_cov = _inputs(gen, 20, 17, dtype, diagonal, 0.0, 0.0, 2.0)
+    # float32 with a full q: log-diagonal scale 1, where q stays within the float32 domain
+    q_log_scale = 1.0 if dtype == torch.float32 and not diagonal else 2.0
+    _, _, q_mean, q_cov = _inputs(gen, 20, 17, dtype, diagonal, 0.0, 0.0, q_log_scale)
     for proj in (GaussianEntropyKLProjection(0.1, 0.05), GaussianKLProjection(0.1)):
         mean, cov = proj(*proj.inverse(q_mean, q_cov), q_mean, q_cov)
         torch.testing.assert_close(mean, q_mean)
