@@ -99,7 +99,7 @@ from .entropy import entropy_loss_shift
 from .gaussian import (
     cov_parts_log_std,
     kl_parts_log_std,
-    mean_part_log_std,
+    mean_part,
     whitened_kl_parts,
     wide_dtype,
 )
@@ -128,34 +128,37 @@ def _eta2_kl(m: Tensor, r: Tensor, e: Tensor, eps: Tensor, active: Tensor) -> Te
 
 
 def _shrink_mean(
-    mean: Tensor, q_mean: Tensor, m_wide: Tensor, cov_kl: Tensor, eps: Tensor, move: Tensor
+    q_mean: Tensor, diff: Tensor, m_wide: Tensor, cov_kl: Tensor, eps: Tensor, move: Tensor
 ) -> Tensor:
     r"""Step 2: $\mu' = \mu_q + \eta_1(\mu - \mu_q)$ with $\eta_1 = \sqrt{t_1/m}$,
     $t_1 = \epsilon - (r' + e')$, where ``move``; the mean is kept elsewhere.
 
-    The step is taken in the dtype of ``m_wide`` (`wide_dtype()`) and rounded towards $\mu_q$
-    (`_round_towards()`), so that no coordinate of $\mu' - \mu_q$ exceeds the step: for a
-    diagonal q the mean part is then at most $\eta_1^2 m = t_1$ even where an ulp of
-    $\mu_q$ is a sizeable share of $\sigma_q$.
+    ``diff`` $= \mu - \mu_q$ and ``m_wide`` $= m$ are in `wide_dtype()` (float64): the step
+    is taken there and the result rounded towards $\mu_q$ (`_round_towards()`), so that no
+    coordinate of $\mu' - \mu_q$ exceeds the step. For a diagonal q the mean part is then at
+    most $\eta_1^2 m = t_1$ even where an ulp of $\mu_q$ is a sizeable share of
+    $\sigma_q$; for a full q the domain check on $|A_q^{-1}||\mu_q|$ keeps it within the
+    rounding slack.
     """
     wide = m_wide.dtype
     t1 = (eps - cov_kl).to(wide)
     m_safe = torch.where(move, m_wide, torch.ones_like(m_wide))
     ratio = (t1 / m_safe).clamp(torch.finfo(wide).tiny, 1.0)
     eta1 = torch.where(move, ratio.sqrt(), torch.ones_like(m_wide))
-    step = eta1.unsqueeze(-1) * (mean.to(wide) - q_mean.to(wide))
-    moved = (q_mean.to(wide) + step).to(mean.dtype)
-    return _round_towards(moved, q_mean, step)
+    step = eta1.unsqueeze(-1) * diff
+    q_wide = q_mean.to(wide)
+    moved = (q_wide + step).to(q_mean.dtype)
+    return _round_towards(moved, q_mean, q_wide, step)
 
 
-def _round_towards(value: Tensor, origin: Tensor, step: Tensor) -> Tensor:
+def _round_towards(value: Tensor, origin: Tensor, origin_wide: Tensor, step: Tensor) -> Tensor:
     """``value``, the rounding of ``origin + step``, moved one ulp towards ``origin`` in the
     coordinates where it overshoots ``step`` (compared in ``step``'s wider dtype, where the
     difference of two narrower numbers is exact); the nudge carries no gradient."""
     with torch.no_grad():
-        origin = origin.expand_as(value)
-        over = (value.to(step.dtype) - origin.to(step.dtype)).abs() > step.abs()
-        nudge = torch.where(over, torch.nextafter(value, origin) - value, torch.zeros_like(value))
+        over = (value.to(step.dtype) - origin_wide).abs() > step.abs()
+        toward = torch.nextafter(value, origin.expand_as(value))
+        nudge = torch.where(over, toward - value, torch.zeros_like(value))
     return value + nudge
 
 
@@ -341,7 +344,9 @@ def _dampen_diag(
     $\eta^*$ with $c(\eta^*) = \epsilon - m$, $\lambda_j =
     \sigma_j^2/\sigma_{q,j}^2$ (see the module docstring).
     """
-    m_wide = mean_part_log_std(mean, q_mean, q_log_std)
+    wide = wide_dtype(mean.dtype)
+    diff = mean.to(wide) - q_mean.to(wide)
+    m_wide = mean_part(diff * torch.exp(-q_log_std.to(wide)))
     m = m_wide.to(log_std.dtype)
     r, e = cov_parts_log_std(log_std, q_log_std)
     active = (m + r + e) > eps
@@ -361,7 +366,7 @@ def _dampen_diag(
             rho, q_log_std, target, log_eta, log_gamma, dlog, dc, inside
         )
         new_log_std = torch.where(inside.unsqueeze(-1), exact_log_std, new_log_std)
-    return _shrink_mean(mean, q_mean, m_wide, cov_kl, eps, move), new_log_std.exp()
+    return _shrink_mean(q_mean, diff, m_wide, cov_kl, eps, move), new_log_std.exp()
 
 
 def _dampen_full(
@@ -428,7 +433,8 @@ def _dampen_full(
         inner = inner + delta[..., None, None] * dl_deta
     new_tril = torch.where(active[..., None, None], q_tril @ inner, scale_tril.expand(*batch, d, d))
     move = active & ~inside & (m > eps - cov_kl)
-    new_mean = _shrink_mean(mean.expand(*batch, d), q_mean, m_wide, cov_kl, eps, move)
+    diff = (mean.to(m_wide.dtype) - q_mean.to(m_wide.dtype)).expand(*batch, d)
+    new_mean = _shrink_mean(q_mean, diff, m_wide, cov_kl, eps, move)
     return new_mean, new_tril
 
 
