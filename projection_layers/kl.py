@@ -63,9 +63,36 @@ $\pm 20$ stay finite in float32. The full case gets the Cholesky factor of
 $\Sigma' = A_q[(1-\eta_2)I + \eta_2 MM^T]A_q^T$ from a QR decomposition of
 $[\sqrt{1-\eta_2}\,I;\ \sqrt{\eta_2}M^T]$, which never squares M (a Cholesky of
 $MM^T$ would fail for ill-conditioned inputs). Both sides of every ``torch.where`` are
-computed on safe operands, so inactive branches give zero, not NaN, gradients. In float32 a KL is
-only as accurate as the triangular solves with q's Cholesky factor: for $\mathrm{cond}(A_q)$
-of 1e4 and more use float64.
+computed on safe operands, so inactive branches give zero, not NaN, gradients.
+
+**Domain.** With u the dtype's unit roundoff (float32 or float64) and the slack
+$\sqrt u\max(1, \epsilon)$ of `kl_feasible()`, every output satisfies the bounds up to that
+slack for finite inputs with
+
+* a diagonal q: any positive, finite $\sigma_q$ and any finite means. The mean part $m_q$ and
+  the mean step are computed in float64 from the inputs cast first (the difference of two float32
+  means is exact there, and $m_q$ of an offset of $10^{30}\sigma_q$ does not overflow), and the
+  step is rounded towards $\mu_q$, so the rounded mean never adds to $m_q$, even where an ulp
+  of $\mu_q$ is a tenth of $\sigma_q$;
+* a full q: ``q_scale_tril`` lower-triangular with a positive diagonal, and both Skeel's
+  condition number $\|\,|A_q^{-1}|\,|A_q|\,\|_\infty$ and
+  $\|\,|A_q^{-1}|\,|\mu_q|\,\|_\infty$ at most $1/\sqrt u$ (2.9e3 in float32, 6.7e7 in
+  float64): a solve with $A_q$ is off by about that many ulps, and an ulp of $\mu_q$ moves
+  the whitened mean by the second number of ulps. Scaling the rows of $A_q$ changes neither;
+  measured on random factors, the KL exceeds $\epsilon$ by more than the slack only from about
+  ten times these limits on;
+* for a full q, the log Cholesky diagonal after the entropy shift inside
+  $[\log t, \log M]$ of the dtype, t the smallest normal and M the largest finite number
+  ($[-87.3, 88.7]$ in float32), where ``exp`` gives a positive finite number.
+
+With ``exact=True`` a diagonal row whose log-std gap $|\log\sigma_j - \log\sigma_{q,j}|$
+exceeds $\log(M)/4$ (22 in float32, 177 in float64; $\lambda_j^2$ would overflow) keeps the
+closed form, which is feasible but inside the boundary.
+
+Outside it the layer raises ``ValueError`` naming the limit (in eager mode; the checks read the
+data, so they are skipped under ``torch.func`` transforms, ``torch.compile`` and
+`set_validate_args(False)`, where out-of-domain input is the caller's responsibility). A NaN in a
+row gives NaN in that row's output and nothing else.
 
 This module holds the closed form, the exact variant and their checks together (one constraint
 family); the exact root and its derivative correction make it longer than the others.
@@ -356,8 +383,11 @@ def _dampen_diag(
     cov_kl = r2 + e2
     move = active & (m > eps - cov_kl)
     if exact:
-        inside = active & ~move
         rho, target = log_std - q_log_std, eps - m
+        # the root needs lambda_j = exp(2 rho_j) and its square finite; beyond that (log-std
+        # gaps over 22 in float32) the closed form, which is feasible, is kept
+        resolved = rho.detach().abs().amax(-1) <= 0.25 * math.log(torch.finfo(rho.dtype).max)
+        inside = active & ~move & resolved
         with torch.no_grad():
             log_lam = 2.0 * rho
             log_eta, log_gamma = _cov_root(log_lam, r + e, target, eta2, inside)

@@ -282,3 +282,20 @@ def test_empty_batches_give_empty_results(dtype, exact, full):
     assert out.shape == tril_p.shape
     assert e.feasible(out).shape == (0,)
     assert PF.entropy_kl_projection(m, tril_p, q_mean, q, EPS, BETA)[0].shape == (0, d)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("gap", [-400.0, -80.0, -23.0, 22.0, 23.0, 45.0, 80.0, 180.0, 400.0])
+def test_diagonal_log_std_gaps_beyond_the_exp_range_stay_feasible(dtype, exact, gap):
+    """Log-std gaps whose exp(2 gap) overflows (45 in float32): the closed form is kept."""
+    qs, qm = torch.ones(2, 3, dtype=dtype), torch.zeros(2, 3, dtype=dtype)
+    lam = torch.full((2, 3), gap, dtype=dtype)
+    lam[1, 0] = 0.0
+    mean = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], dtype=dtype)
+    for layer in _layers(exact):
+        m, s = layer(mean, lam, qm, qs)
+        assert torch.isfinite(m).all() and torch.isfinite(s).all() and (s > 0).all()
+        kl, ent_loss = reference_kl(m, s, qm, qs, True)
+        assert kl.max().item() <= EPS + _slack(dtype)
+        assert layer.feasible(m, s, qm, qs).all()
