@@ -546,8 +546,11 @@ def entropy_kl_projection(
         ``(mean, scale_tril)``, or ``(mean, std)`` in the diagonal case.
 
     Raises:
-        ValueError: on eps <= 0, beta < 0, beta >= eps, mismatched shapes, or a non-positive
-            diagonal in ``q_scale_tril``.
+        ValueError: on eps <= 0, beta < 0, beta >= eps, mismatched shapes, a non-positive
+            diagonal in ``q_scale_tril``, a ``q_scale_tril`` that is not lower-triangular, or
+            input outside the domain of the module docstring (conditioning of ``q_scale_tril``
+            or ``q_mean`` beyond $1/\sqrt u$ of the dtype, a log Cholesky diagonal whose
+            ``exp`` is not a positive finite number).
     """
     check_eps_beta(eps, beta)
     _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)

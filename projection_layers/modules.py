@@ -72,6 +72,11 @@ class GaussianEntropyProjection(_BoundMixin):
         diagonal: the parameterisation: ``lam [..., d] -> std`` (True) or
             ``tril_param [..., d, d] -> scale_tril`` (False).
 
+    Raises:
+        ValueError: in ``forward``, for a non-finite bound, or where a projected log-std lies
+            outside the range whose ``exp`` is a positive finite number of the dtype
+            ([-87.3, 88.7] in float32; see the domain in the guide).
+
     Example:
         >>> proj = GaussianEntropyProjection(min_entropy=0.0)
         >>> std = proj(torch.full((4, 3), -5.0))   # entropy raised to 0 for each of 4 rows
@@ -244,6 +249,11 @@ class GaussianKLProjection(_TrustRegion):
         eps: the KL bound, > 0.
         exact: land on $\mathrm{KL} = \epsilon$ whenever the bound is active (see
             [`kl`][projection_layers.kl]).
+
+    Raises:
+        ValueError: in ``forward``, for input outside the domain stated in
+            [`kl`][projection_layers.kl] (a ``q_scale_tril`` that is not lower-triangular or
+            too ill-conditioned for the dtype, among others).
     """
 
     def __init__(self, eps: float, exact: bool = False) -> None:
@@ -278,6 +288,10 @@ class GaussianEntropyKLProjection(_TrustRegion):
             superfluous and the paper's covariance step is not defined).
         exact: land on $\mathrm{KL} = \epsilon$ whenever the KL bound is active, where the
             closed form of Sec. 3 can land inside (see [`kl`][projection_layers.kl]).
+
+    Raises:
+        ValueError: in ``forward``, as
+            [`GaussianKLProjection`][projection_layers.GaussianKLProjection].
 
     Example:
         >>> proj = GaussianEntropyKLProjection(eps=0.1, beta=0.05)
