@@ -110,7 +110,8 @@ def entropy_feasible(
     atol: float | None = None,
 ) -> Tensor:
     r"""Whether a Gaussian satisfies the bound of Prop. 2 ($\mathcal H \ge c$) or Prop. 1
-    ($\mathcal H = c$), up to rounding, per batch element.
+    ($\mathcal H = c$), up to rounding, per batch element (the entropy computed in float64, the
+    slack that of ``scale``'s dtype; False for NaN).
 
     Args:
         scale: the std ``[..., d]`` (``diagonal=True``) or the Cholesky factor ``[..., d, d]``.
@@ -123,9 +124,10 @@ def entropy_feasible(
     Returns:
         A bool tensor ``[...]``.
     """
-    entropy = gaussian_entropy_diag(scale) if diagonal else gaussian_entropy(scale)
+    wide = scale.to(torch.promote_types(scale.dtype, torch.float64))  # conservative: no rounding
+    entropy = gaussian_entropy_diag(wide) if diagonal else gaussian_entropy(wide)
     bound = as_bound(min_entropy, entropy)
-    slack = rounding_slack(entropy, bound, atol)
+    slack = rounding_slack(scale, bound, atol)  # the rounding of the output's dtype
     if equality:
         return (entropy - bound).abs() <= slack
     return entropy >= bound - slack

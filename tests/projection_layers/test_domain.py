@@ -299,3 +299,42 @@ def test_diagonal_log_std_gaps_beyond_the_exp_range_stay_feasible(dtype, exact, 
         kl, ent_loss = reference_kl(m, s, qm, qs, True)
         assert kl.max().item() <= EPS + _slack(dtype)
         assert layer.feasible(m, s, qm, qs).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    d=st.integers(1, 100),
+    dtype=dtypes,
+    full=st.booleans(),
+    equality=st.booleans(),
+    lam_scale=st.sampled_from([0.1, 5.0, 20.0, 100.0]),
+    bound_per_dim=st.floats(-120.0, 120.0),
+)
+def test_entropy_bound_holds_or_the_std_range_error_names_lam(
+    seed, d, dtype, full, equality, lam_scale, bound_per_dim
+):
+    gen = torch.Generator().manual_seed(seed)
+    lam = torch.randn(8, d, generator=gen, dtype=torch.float64) * lam_scale
+    param = torch.diag_embed(lam) if full else lam
+    param, c = param.to(dtype), bound_per_dim * d
+    layer = GaussianEntropyProjection(c, equality=equality, diagonal=not full)
+    log_std = lam + PF.entropy_shift(lam, c, equality).unsqueeze(-1)  # float64: the answer
+    low, high = (math.log(torch.finfo(dtype).tiny), math.log(torch.finfo(dtype).max))
+    # margin of the float64 answer against the rounding of the float32 one
+    margin = 1e-3 * max(1.0, float(log_std.abs().max()))
+    if float(log_std.min()) < low - margin or float(log_std.max()) > high + margin:
+        with pytest.raises(ValueError, match="(lam|tril_param) gives log-stds"):
+            layer(param)
+        return
+    if float(log_std.min()) < low + margin or float(log_std.max()) > high - margin:
+        return  # at the edge of the range either outcome is right
+    out = layer(param)
+    diag = torch.diagonal(out, dim1=-2, dim2=-1) if full else out
+    assert torch.isfinite(diag).all() and (diag > 0).all()
+    entropy = PF.gaussian_entropy_diag(diag.double())
+    slack = math.sqrt(torch.finfo(dtype).eps) * max(1.0, abs(c))
+    assert (entropy >= c - slack).all()
+    if equality:
+        assert ((entropy - c).abs() <= slack).all()
+    assert layer.feasible(out).all()
