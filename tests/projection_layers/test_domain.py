@@ -30,6 +30,16 @@ def _layers(exact):
     return (GaussianEntropyKLProjection(EPS, BETA, exact), GaussianKLProjection(EPS, exact))
 
 
+def _assert_within(layer, mean, scale, q_mean, q_scale, diagonal, dtype):
+    """The float64 reference KL (and entropy loss) within the slack, and feasible agrees."""
+    assert torch.isfinite(mean).all() and torch.isfinite(scale).all()
+    kl, ent_loss = reference_kl(mean, scale, q_mean, q_scale, diagonal)
+    assert kl.max().item() <= EPS + _slack(dtype), kl.max().item()
+    if layer.beta is not None:
+        assert ent_loss.max().item() <= BETA + _slack(dtype)
+    assert layer.feasible(mean, scale, q_mean, q_scale).all()
+
+
 @pytest.mark.parametrize("exact", [False, True])
 @pytest.mark.parametrize("layer_cls", [GaussianKLProjection, GaussianEntropyKLProjection])
 def test_float32_mean_far_from_zero_in_units_of_sigma_q(layer_cls, exact):
@@ -42,10 +52,7 @@ def test_float32_mean_far_from_zero_in_units_of_sigma_q(layer_cls, exact):
     qm, qs = torch.tensor([1.0]), torch.tensor([1e-6])
     for offset in (1.0, 1e5 * 1e-6, 1e19 * 1e-6, 1e30 * 1e-6, 3e38):
         m, s = layer(qm + offset, qs.log(), qm, qs)
-        kl, _ = reference_kl(m, s, qm, qs, True)
-        assert torch.isfinite(m).all() and torch.isfinite(s).all()
-        assert kl.item() <= EPS + _slack(torch.float32), (offset, kl.item())
-        assert layer.feasible(m, s, qm, qs).all()
+        _assert_within(layer, m, s, qm, qs, True, torch.float32)
 
 
 @settings(max_examples=80, deadline=None)
@@ -74,11 +81,7 @@ def test_diagonal_bound_holds_for_any_mean_and_scale(
         return
     for layer in _layers(exact):
         m, s = layer(mean, lam, qm, qs)
-        kl, ent_loss = reference_kl(m, s, qm, qs, True)
-        assert kl.max().item() <= EPS + _slack(dtype)
-        if layer.beta is not None:
-            assert ent_loss.max().item() <= BETA + _slack(dtype)
-        assert layer.feasible(m, s, qm, qs).all()
+        _assert_within(layer, m, s, qm, qs, True, dtype)
 
 
 def _conditioned_tril(gen, n, d, log_cond, dtype):
@@ -119,11 +122,7 @@ def test_full_bound_holds_inside_the_domain_and_raises_outside(
                 layer(mean, tril_p, qm, q_tril)
             continue
         m, a = layer(mean, tril_p, qm, q_tril)
-        kl, ent_loss = reference_kl(m, a, qm, q_tril, False)
-        assert kl.max().item() <= EPS + _slack(dtype)
-        if layer.beta is not None:
-            assert ent_loss.max().item() <= BETA + _slack(dtype)
-        assert layer.feasible(m, a, qm, q_tril).all()
+        _assert_within(layer, m, a, qm, q_tril, False, dtype)
 
 
 @settings(max_examples=40, deadline=None)
@@ -189,8 +188,7 @@ def test_q_scale_tril_that_is_not_lower_triangular_is_refused():
             # feasible cannot certify a KL against a factor of the wrong form
             assert not layer.feasible(torch.zeros(3), lower, torch.zeros(3), bad)
         m, a = layer(mp, tp, torch.zeros(3), lower)
-        kl, _ = reference_kl(m, a, torch.zeros(3), lower, False)
-        assert kl.item() <= EPS + _slack(torch.float32)
+        _assert_within(layer, m, a, torch.zeros(3), lower, False, torch.float32)
 
 
 def test_condition_limit_and_mean_resolution_errors_name_the_limit():
@@ -295,10 +293,8 @@ def test_diagonal_log_std_gaps_beyond_the_exp_range_stay_feasible(dtype, exact, 
     mean = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], dtype=dtype)
     for layer in _layers(exact):
         m, s = layer(mean, lam, qm, qs)
-        assert torch.isfinite(m).all() and torch.isfinite(s).all() and (s > 0).all()
-        kl, ent_loss = reference_kl(m, s, qm, qs, True)
-        assert kl.max().item() <= EPS + _slack(dtype)
-        assert layer.feasible(m, s, qm, qs).all()
+        assert (s > 0).all()
+        _assert_within(layer, m, s, qm, qs, True, dtype)
 
 
 @settings(max_examples=60, deadline=None)
