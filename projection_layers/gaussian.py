@@ -121,7 +121,8 @@ def whitened_kl_parts(
     q_tril = q_scale_tril.expand(*batch, d, d)
     wide = wide_dtype(mean.dtype)
     diff = (mean.to(wide) - q_mean.to(wide)).expand(*batch, d)
-    z = torch.linalg.solve_triangular(q_tril.to(wide), diff.unsqueeze(-1), upper=False)
+    q_wide = q_scale_tril.to(wide).expand(*batch, d, d)  # cast before expanding: no copies
+    z = torch.linalg.solve_triangular(q_wide, diff.unsqueeze(-1), upper=False)
     m = mean_part(z.squeeze(-1))
     rel = torch.linalg.solve_triangular(q_tril, scale_tril.expand(*batch, d, d), upper=False)
     r = 0.5 * (rel.square().sum((-2, -1)) - d)
