@@ -2,6 +2,9 @@ site_name: projection-layers
 site_description: Differentiable constraint-space projections for PyTorch, direct policy search, and entropy-constrained PPO/TRPO for Stable-Baselines3.
 repo_name: projection-layers
 strict: true
+# the build's own code (hooks, the API reference's griffe extension) is not a page
+exclude_docs: |
+  hooks/
 theme:
   name: material
   features:
@@ -16,9 +19,13 @@ markdown_extensions:
       generic: true
   - pymdownx.highlight
   - pymdownx.superfences
+# KaTeX ships with the site (docs/vendor/katex), so the math renders offline too
 extra_javascript:
-  - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - vendor/katex/katex.min.js
+  - javascripts/katex.js
+extra_css:
+  - vendor/katex/katex.min.css
+  - stylesheets/extra.css
 hooks:
   - docs/hooks/results_figures.py
 plugins:
@@ -28,6 +35,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - docs/hooks/griffe_examples.py:ExampleSections
             docstring_style: google
             show_source: false
             show_root_heading: true
