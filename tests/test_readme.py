@@ -1,4 +1,7 @@
-"""The README's set-up commands are the ones CI runs, and what they name exists."""
+"""The README's set-up commands are the ones CI runs, and its first example gives what it says.
+
+tests/test_docs.py runs every code block of the README and docs/ and checks every path they name.
+"""
 
 import re
 import subprocess
@@ -33,11 +36,6 @@ def test_ci_runs_the_readme_test_command_verbatim():
     assert 'bash -c "$TEST_COMMAND"' in (ROOT / ".ci" / "run").read_text()
 
 
-def test_every_config_named_in_the_readme_exists():
-    for name in set(re.findall(r"configs/[\w/.-]+\.ya?ml", README)):
-        assert (ROOT / name).is_file(), name
-
-
 def test_projection_layers_example_runs():
     block = re.findall(r"```python\n(.*?)```", README, flags=re.S)[0]
     assert "GaussianEntropyKLProjection" in block
@@ -46,13 +44,6 @@ def test_projection_layers_example_runs():
     pf = namespace["PF"]
     assert float(pf.softmax_entropy(namespace["log_p"]).min()) >= 0.5 - 1e-5
     assert float(pf.gaussian_entropy_diag(namespace["std"]).min()) >= -1e-5
-
-
-def test_every_docs_page_linked_from_the_readme_exists():
-    pages = set(re.findall(r"\]\((docs/[\w/.-]+\.md)", README))
-    assert pages, "the README links into the docs"
-    for page in pages:
-        assert (ROOT / page).is_file(), page
 
 
 def test_readme_stays_short_and_cites_the_paper():
