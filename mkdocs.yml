@@ -7,6 +7,7 @@ exclude_docs: |
   hooks/
 theme:
   name: material
+  font: false  # system fonts: the site loads nothing from outside, so it works offline
   features:
     - navigation.sections
     - content.code.copy

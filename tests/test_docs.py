@@ -109,7 +109,9 @@ if os.environ.get("DOCS_TEST_ITERATIONS"):
 # options appended to a command to make it cheap (the last value of an option wins)
 _BUDGET = {
     "experiments.benchmarks.layers": ["--dims", "2", "--cases", "entropy-diag"],
-    "experiments.benchmarks.sb3": ["--steps", "256", "--reps", "1", "--envs", "CartPole-v1"],
+    "experiments.benchmarks.sb3": [
+        *("--steps", "256", "--reps", "1", "--envs", "CartPole-v1", "--pairs", "PPO"),
+    ],
     "experiments.benchmarks.search_cost": [
         *("--dims", "2", "--iterations", "1", "--repeats", "1", "--eval-repeats", "1"),
     ],
@@ -264,6 +266,10 @@ def _check_study(cmd: list[str]) -> None:
     assert smoke.is_file(), f"{args.config}: no {smoke.relative_to(ROOT)} for its test"
 
 
+# commands that need nothing from the ones before them and already ran in this session
+_STANDALONE_DONE: set[tuple[str, ...]] = set()
+
+
 def _run_shell(block: Block, cwd: Path, env: dict[str, str]) -> list[str]:
     skipped = []
     for cmd in _commands(block.code):
@@ -275,6 +281,9 @@ def _run_shell(block: Block, cwd: Path, env: dict[str, str]) -> list[str]:
         if action == "check":
             _check_study(cmd)
             continue
+        standalone = "--report-only" in cmd or _module(cmd) in _BUDGET and "visualize" not in cmd[2]
+        if standalone and tuple(cmd) in _STANDALONE_DONE:
+            continue  # the same command on another page passed already
         if "--report-only" in cmd:
             config = next(t for t in cmd if t.endswith(".yaml"))
             records = ROOT / "results" / Path(config).stem
@@ -284,6 +293,8 @@ def _run_shell(block: Block, cwd: Path, env: dict[str, str]) -> list[str]:
         if action == "budget":
             argv += _BUDGET[_module(cmd)]
         _run(argv, cwd, env, what)
+        if standalone:
+            _STANDALONE_DONE.add(tuple(cmd))
     return skipped
 
 
@@ -428,3 +439,48 @@ def test_every_python_name_the_page_gives_exists(page: Path) -> None:
             _resolve(name)
         except (ImportError, AttributeError) as e:
             pytest.fail(f"{page.name}: `{name}` does not resolve ({e})")
+
+
+# ---- the built site
+
+
+@pytest.fixture(scope="module")
+def built_site(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    site = tmp_path_factory.mktemp("site")
+    env = dict(os.environ, NO_MKDOCS_2_WARNING="1", PYTHONPATH=str(ROOT))
+    _run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(site)], ROOT, env, "mkdocs"
+    )
+    return site
+
+
+def _text_outside_math_and_code(html: str) -> str:
+    """The text of the page's article (the navigation's copies of headings are typeset by
+    javascripts/katex.js), without code and without the math arithmatex wrapped."""
+    html = "".join(re.findall(r"<article\b.*?</article>", html, flags=re.S))
+    html = re.sub(r"<(code|pre|script|style)\b.*?</\1>", " ", html, flags=re.S)
+    html = re.sub(r'<(span|div) class="arithmatex">.*?</\1>', " ", html, flags=re.S)
+    return re.sub(r"<[^>]+>", " ", html)
+
+
+@pytest.mark.slow
+def test_site_renders_math_offline_and_leaves_no_raw_tex(built_site: Path) -> None:
+    """The math renderer ships with the site, and every formula of the pages and docstrings
+    reaches it (arithmatex wraps it); a formula Markdown did not recognise stays raw TeX."""
+    pages, raw = sorted(built_site.rglob("*.html")), []
+    assert pages
+    for page in pages:
+        html = page.read_text()
+        remote = re.findall(r'<(?:script|link)\b[^>]*(?:src|href)="(https?://[^"]+)"', html)
+        assert not remote, f"{page.relative_to(built_site)} loads {remote}"
+        for local in re.findall(r'<script src="([^"]+)"', html):
+            local = local.split("?")[0]
+            where = built_site / local.lstrip("/") if local.startswith("/") else page.parent / local
+            assert where.resolve().is_file(), f"{page.relative_to(built_site)}: {local}"
+        found = re.findall(r"\$\$|\$[^$\s][^$]*\$|\\\(|\\\[", _text_outside_math_and_code(html))
+        raw += [f"{page.relative_to(built_site)}: {' '.join(t.split())[:80]}" for t in found]
+    assert not raw, "raw TeX:\n" + "\n".join(raw)
+    assert (built_site / "vendor" / "katex" / "katex.min.js").is_file()
+    assert not (built_site / "hooks").exists(), "the build's hooks are not pages"
+    reference = (built_site / "reference" / "projection_layers" / "index.html").read_text()
+    assert "_BoundMixin" not in reference and "<blockquote>" not in reference
