@@ -20,7 +20,8 @@ markdown_extensions:
       generic: true
   - pymdownx.highlight
   - pymdownx.superfences
-# KaTeX ships with the site (docs/vendor/katex), so the math renders offline too
+# KaTeX ships with the site, so the math renders offline too: docs/vendor/katex holds KaTeX 0.19.1
+# (npm package katex: dist/katex.min.js, dist/katex.min.css, dist/fonts/*.woff2, and its LICENSE)
 extra_javascript:
   - vendor/katex/katex.min.js
   - javascripts/katex.js
