@@ -28,10 +28,13 @@ from .gaussian import (
 )
 from .kl import entropy_kl_inverse, entropy_kl_projection, kl_feasible, kl_projection
 from .softmax import (
+    DEFAULT_METHOD,
     METHODS,
+    SoftmaxMethod,
     softmax_entropy,
     softmax_entropy_feasible,
     softmax_entropy_projection,
+    softmax_method,
     softmax_min_entropy,
     softmax_projected_logits,
 )
@@ -45,8 +48,10 @@ from .tempered import (
 )
 
 __all__ = [
+    "DEFAULT_METHOD",
     "LOG_2PI",
     "METHODS",
+    "SoftmaxMethod",
     "bernoulli_entropy",
     "bernoulli_projected_logits",
     "bernoulli_temperature",
@@ -72,6 +77,7 @@ __all__ = [
     "softmax_entropy",
     "softmax_entropy_feasible",
     "softmax_entropy_projection",
+    "softmax_method",
     "softmax_min_entropy",
     "softmax_projected_logits",
     "tempered_bernoulli_projection",

@@ -11,11 +11,17 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from ._support import Projection, check_sizes, project
 from ._validation import as_bound, check_eps_beta, check_positive, rounding_slack
 from .entropy import entropy_feasible, entropy_projection, entropy_projection_diag
 from .kl import entropy_kl_inverse, entropy_kl_projection, kl_feasible, kl_projection
-from .softmax import _check_method, softmax_entropy_feasible, softmax_entropy_projection
-from .tempered import bernoulli_entropy, tempered_bernoulli_projection
+from .softmax import (
+    DEFAULT_METHOD,
+    softmax_entropy_feasible,
+    softmax_method,
+    softmax_projected,
+)
+from .tempered import bernoulli_entropy, bernoulli_projected, bernoulli_projection
 
 
 class _BoundMixin(nn.Module):
@@ -109,25 +115,58 @@ class GaussianEntropyProjection(_BoundMixin):
         return f"min_entropy={self.min_entropy}, equality={self.equality}, diagonal={self.diagonal}"
 
 
-class SoftmaxEntropyProjection(_BoundMixin):
+class _SoftmaxMethodMixin(_BoundMixin):
+    """Holds a checked entry of the soft-max `METHODS` registry (checked once, at construction)
+    and the per-step form every projected distribution calls."""
+
+    method: str
+    exact: bool
+
+    def _init_method(self, method: str, exact: bool, factors: int) -> None:
+        self._spec = softmax_method(method, exact, factors)
+        self.method = method
+        self.exact = bool(exact)
+
+    @property
+    def _fn(self) -> Projection:
+        return self._spec.exact if self.exact else self._spec.project
+
+    @property
+    def weight_name(self) -> str:
+        """What the per-row weight of `projected()` is (``"inverse_temperature"`` of the
+        tempered soft-max, ``"mixture_weight"`` of the mixture)."""
+        return self._spec.weight
+
+    def _method_repr(self) -> str:
+        return f", method={self.method!r}" + (", exact=True" if self.exact else "")
+
+
+class SoftmaxEntropyProjection(_SoftmaxMethodMixin):
     r"""Entropy bound $\mathcal H(\pi(\cdot|s)) \ge \beta$ for soft-max policies (Eq. 7).
 
     ``forward(logits [..., n]) -> log_probs [..., n]``, equal to ``log_softmax(logits)`` where the
-    bound already holds. See
+    bound already holds. Masked actions (logit ``-inf``) keep probability 0 and the bound holds
+    over the allowed ones. See
     [`softmax_entropy_projection()`][projection_layers.functional.softmax_entropy_projection].
 
     Args:
-        min_entropy: $\beta \le \log n$ (checked on the first call, when n is known).
+        min_entropy: $\beta \le \log n$ (checked on each call, when n and the masked actions are
+            known).
         exact: ``method="mixture"`` only: land on $\mathcal H = \beta$ where the bound is
             active (the mixture weight from a few Newton steps) instead of the closed form of
             Sec. 6, which lands inside.
-        method: ``"mixture"``, the paper's mixture with the uniform distribution (Sec. 6), or
-            ``"tempered"``, $\operatorname{softmax}(s z)$ with one $s \in (0, 1]$ per state,
-            the KL projection onto the bound (on the bound, invariant to the logits' scale; see
-            [`tempered`][projection_layers.tempered]).
-        sizes: ``method="tempered"`` only: the category counts of independent factors whose
-            logits lie side by side (a ``MultiDiscrete`` action); the bound is on their total
-            entropy.
+        method: a key of [`METHODS`][projection_layers.softmax.METHODS]: ``"tempered"`` (the
+            default), $\operatorname{softmax}(s z)$ with one $s \in (0, 1]$ per state, the KL
+            projection onto the bound (on the bound, invariant to the logits' scale; see
+            [`tempered`][projection_layers.tempered]), or ``"mixture"``, the paper's mixture
+            with the uniform distribution (Sec. 6).
+        sizes: the category counts of independent factors whose logits lie side by side (a
+            ``MultiDiscrete`` action; methods defined for products only); the bound is on their
+            total entropy.
+
+    Raises:
+        ValueError: for a bound that is not finite, an unknown method, or an option the method
+            does not have.
 
     Example:
         >>> proj = SoftmaxEntropyProjection(min_entropy=0.5)
@@ -139,21 +178,33 @@ class SoftmaxEntropyProjection(_BoundMixin):
         self,
         min_entropy: float | Tensor,
         exact: bool = False,
-        method: str = "mixture",
+        method: str = DEFAULT_METHOD,
         sizes: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
         self._check_bound(min_entropy)
-        _check_method(method, exact, sizes)
+        self.sizes = None if sizes is None else check_sizes(sizes, sum(int(k) for k in sizes))
+        self._init_method(method, exact, 1 if self.sizes is None else len(self.sizes))
         self._init_bound(min_entropy)
-        self.exact = bool(exact)
-        self.method = method
-        self.sizes = None if sizes is None else tuple(int(k) for k in sizes)
+
+    def _sizes(self, logits: Tensor) -> tuple[int, ...]:
+        return check_sizes(self.sizes, logits.shape[-1])
 
     def forward(self, logits: Tensor, min_entropy: float | Tensor | None = None) -> Tensor:
         """Project ``logits``; ``min_entropy`` overrides the stored bound for this call."""
         bound = self._bound(min_entropy, logits)
-        return softmax_entropy_projection(logits, bound, self.exact, self.method, self.sizes)
+        return project(self._fn, logits, bound, self._sizes(logits))[0]
+
+    def projected(self, logits: Tensor, min_entropy: float | None = None) -> tuple[Tensor, Tensor]:
+        r"""The per-step form for a policy: ``(logits, weight)``, the input itself (the same
+        tensor) and a weight of 1 per row where the bound holds in every row, else
+        ``(forward(logits), weight)`` with the method's `weight_name` per row.
+
+        One cheap test of the bound without a graph; the same values and first and second
+        derivatives as ``forward``. Not for ``torch.compile`` (the test reads the data).
+        """
+        beta = self.min_entropy if min_entropy is None else min_entropy
+        return softmax_projected(self._fn, logits, beta, self._sizes(logits))
 
     def feasible(
         self,
@@ -167,33 +218,47 @@ class SoftmaxEntropyProjection(_BoundMixin):
         return softmax_entropy_feasible(log_probs, bound, atol, self.sizes)
 
     def extra_repr(self) -> str:
-        extra = f", method={self.method!r}" if self.method != "mixture" else ""
-        extra += ", exact=True" if self.exact else ""
+        extra = self._method_repr()
         extra += f", sizes={list(self.sizes)}" if self.sizes is not None else ""
         return f"min_entropy={self.min_entropy}{extra}"
 
 
-class BernoulliEntropyProjection(_BoundMixin):
+class BernoulliEntropyProjection(_SoftmaxMethodMixin):
     r"""Entropy bound on independent Bernoulli factors (a ``MultiBinary`` action): their total
     entropy is $\ge \beta$ in every state.
 
-    ``forward(logits [..., n]) -> logits [..., n]``: the tempered logits $s x$ with one
-    $s \in (0, 1]$ per state, the KL projection onto the bound (on the bound where it is active,
-    ``logits`` unchanged where it holds). See
+    ``forward(logits [..., n]) -> logits [..., n]``: each bit is the two-category soft-max of
+    $(0, x_k)$, projected by a soft-max method defined for products; the tempered one (the
+    default, the only one so far) gives $s x$ with one $s \in (0, 1]$ per state, the KL
+    projection onto the bound (on the bound where it is active, ``logits`` unchanged where it
+    holds). A bit with logit $\pm\infty$ (masked) stays certain. See
     [`tempered_bernoulli_projection()`][projection_layers.tempered.tempered_bernoulli_projection].
 
     Args:
         min_entropy: $\beta \le n\log 2$.
+        method: a key of [`METHODS`][projection_layers.softmax.METHODS] defined for products.
+        exact: for a method with an exact variant.
+
+    Raises:
+        ValueError: for a bound that is not finite or a method not defined for products.
     """
 
-    def __init__(self, min_entropy: float | Tensor) -> None:
+    def __init__(
+        self, min_entropy: float | Tensor, method: str = DEFAULT_METHOD, exact: bool = False
+    ) -> None:
         super().__init__()
         self._check_bound(min_entropy)
+        self._init_method(method, exact, factors=2)  # a product of Bernoulli factors
         self._init_bound(min_entropy)
 
     def forward(self, logits: Tensor, min_entropy: float | Tensor | None = None) -> Tensor:
         """Project Bernoulli ``logits``; ``min_entropy`` overrides the stored bound."""
-        return tempered_bernoulli_projection(logits, self._bound(min_entropy, logits))
+        return bernoulli_projection(self._fn, logits, self._bound(min_entropy, logits))[0]
+
+    def projected(self, logits: Tensor, min_entropy: float | None = None) -> tuple[Tensor, Tensor]:
+        """The per-step form for a policy, as `SoftmaxEntropyProjection.projected()`."""
+        beta = self.min_entropy if min_entropy is None else min_entropy
+        return bernoulli_projected(self._fn, logits, beta)
 
     def feasible(
         self,
@@ -208,7 +273,7 @@ class BernoulliEntropyProjection(_BoundMixin):
         return entropy >= bound - rounding_slack(entropy, bound, atol)
 
     def extra_repr(self) -> str:
-        return f"min_entropy={self.min_entropy}"
+        return f"min_entropy={self.min_entropy}{self._method_repr()}"
 
 
 class _TrustRegion(nn.Module):

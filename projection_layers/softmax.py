@@ -41,22 +41,31 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from ._numerics import bracketed_newton, log_floor, newton_steps, on_rows
-from ._validation import as_bound, check_min_entropy, rounding_slack
-from .tempered import tempered_softmax_projection
+from ._support import (
+    Projection,
+    check_sizes,
+    project,
+    unless_bound_holds,
+    where_allowed,
+)
+from ._validation import as_bound, rounding_slack
+from .tempered import tempered_projection
 
 
 def softmax_entropy(logits: Tensor, sizes: Sequence[int] | None = None) -> Tensor:
     r"""Entropy $-\sum_i r_i\log r_i$ of ``softmax(logits)``, ``[...]``, in log space; with
-    ``sizes``, the total entropy of independent factors whose logits lie side by side."""
+    ``sizes``, the total entropy of independent factors whose logits lie side by side. Masked
+    actions (logit ``-inf``) add 0 and pass no gradient."""
     if sizes is not None and len(tuple(sizes)) > 1:
         return sum(softmax_entropy(t) for t in torch.split(logits, list(sizes), dim=-1))
     log_p = torch.log_softmax(logits, dim=-1)
-    return -(log_p.exp() * log_p).sum(-1)
+    return -(log_p.exp() * torch.where(torch.isneginf(log_p), 0.0, log_p)).sum(-1)
 
 
 def softmax_min_entropy(logits: Tensor, sizes: Sequence[int] | None = None) -> float:
@@ -64,7 +73,7 @@ def softmax_min_entropy(logits: Tensor, sizes: Sequence[int] | None = None) -> f
     (with ``sizes``, of the factors' total entropy), as a float, without gradient: a cheap test
     of whether a bound binds anywhere in a batch; ``inf`` for an empty batch. A policy calls it
     once per environment step, so it records no graph and takes the fewest ops
-    ($-r\log r$ by ``torch.special.entr``)."""
+    ($-r\log r$ by ``torch.special.entr``, 0 for a masked action)."""
     if logits.numel() == 0:
         return math.inf
     x = logits.detach() if logits.requires_grad else logits
@@ -87,83 +96,124 @@ def mixture_alpha_cap(dtype: torch.dtype) -> float:
     return 1.0 - 64 * torch.finfo(dtype).eps
 
 
-def _entropy_terms(logits: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _uniform(allowed: Tensor | None, n: int, like: Tensor) -> tuple[float | Tensor, float | Tensor]:
+    r"""$(u, \log k)$: the uniform distribution on the allowed actions (``1/n`` without a mask,
+    else ``[..., n]``, 0 on masked entries) and the log of their number (per row with a mask)."""
+    if allowed is None:
+        return 1.0 / n, math.log(n)
+    k = allowed.sum(-1, keepdim=True).to(like.dtype)
+    return allowed.to(like.dtype) / k, k.squeeze(-1).log()
+
+
+def _entropy_terms(logits: Tensor, allowed: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
     """``(log r, r, H(r))`` of ``r = softmax(logits)``, computed once for the test and the map."""
     log_r = torch.log_softmax(logits, dim=-1)
     r = log_r.exp()
-    return log_r, r, -torch.linalg.vecdot(r, log_r)
+    return log_r, r, -torch.linalg.vecdot(r, where_allowed(log_r, allowed, 0.0))
 
 
-def _closed_form(log_r: Tensor, r: Tensor, entropy: Tensor, min_entropy: float | Tensor) -> Tensor:
-    r"""Sec. 6: $\log(\alpha r + (1-\alpha)/n)$ where $\mathcal H(r) < \beta$, else $\log r$.
+def _closed_form(
+    logits: Tensor, beta: Tensor, sizes: tuple[int, ...], allowed: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    r"""Sec. 6: $(\log(\alpha r + (1-\alpha)u), \alpha)$ where $\mathcal H(r) < \beta$, else
+    $(\log r, 1)$; u uniform on the allowed actions.
 
     Safe operands: in rows where the bound holds the unselected mixture is evaluated at
-    $\alpha = 1/2$, where it is positive, so its (zero) gradient is not $0/0$. Where it is
-    active, $\alpha \le$ `mixture_alpha_cap()` keeps the mixture at least 64 ulp / n, so its log
-    and derivatives are finite even where r underflows (logits of $\pm 10^4$).
+    $\alpha = 1/2$, where it is positive, so its (zero) gradient is not $0/0$; on masked entries
+    the log is taken of 1 and replaced by ``-inf``. Where it is active, $\alpha \le$
+    `mixture_alpha_cap()` keeps the mixture at least 64 ulp / n, so its log and derivatives are
+    finite even where r underflows (logits of $\pm 10^4$).
     """
-    n = r.shape[-1]
-    log_n = math.log(n)
-    beta = as_bound(min_entropy, r)
+    log_r, r, entropy = _entropy_terms(logits, allowed)
+    u, log_n = _uniform(allowed, r.shape[-1], r)
     active = entropy < beta
     gap = torch.where(active, log_n - entropy, torch.ones_like(entropy))
     alpha = ((log_n - beta) / gap).clamp(0.0, mixture_alpha_cap(r.dtype))
-    alpha = torch.where(active, alpha, torch.full_like(alpha, 0.5)).unsqueeze(-1)
-    mixed = torch.addcmul((1.0 - alpha) / n, alpha, r).log()
-    return torch.where(active.unsqueeze(-1), mixed, log_r)
+    alpha = torch.where(active, alpha, torch.full_like(alpha, 0.5))
+    mixed = torch.addcmul((1.0 - alpha.unsqueeze(-1)) * u, alpha.unsqueeze(-1), r)
+    mixed = where_allowed(where_allowed(mixed, allowed, 1.0).log(), allowed, -math.inf)
+    out = torch.where(active.unsqueeze(-1), mixed, log_r)
+    return out, torch.where(active, alpha, torch.ones_like(alpha))
 
 
-def _mixture(log_alpha: Tensor, r: Tensor) -> Tensor:
-    r"""$p = \alpha r + (1-\alpha)/n$ from $\log\alpha$, floored at ``tiny``."""
-    n = r.shape[-1]
+def _mixture(log_alpha: Tensor, r: Tensor, u: float | Tensor) -> Tensor:
+    r"""$p = \alpha r + (1-\alpha)u$ from $\log\alpha$, floored at ``tiny``."""
     alpha = log_alpha.exp().unsqueeze(-1)
-    rest = -torch.expm1(log_alpha).unsqueeze(-1) / n
+    rest = -torch.expm1(log_alpha).unsqueeze(-1) * u
     return torch.addcmul(rest, alpha, r).clamp_min(torch.finfo(r.dtype).tiny)
 
 
 def _softmax_root(
-    log_r: Tensor, r: Tensor, beta: Tensor, entropy: Tensor, active: Tensor
+    log_r: Tensor, r: Tensor, beta: Tensor, entropy: Tensor, active: Tensor, allowed: Tensor | None
 ) -> Tensor:
     r"""$v = \log\alpha$ with $\mathcal H(\alpha r + (1-\alpha)u) = \beta$ where
-    ``active`` (else 0), by Newton on $\log(\log n - \mathcal H) = \log(\log n - \beta)$.
+    ``active`` (else 0), by Newton on $\log(\log k - \mathcal H) = \log(\log k - \beta)$.
     No autograd."""
     n = r.shape[-1]
-    log_n = math.log(n)
+    u, log_n = _uniform(allowed, n, r)
     tiny = torch.finfo(r.dtype).tiny
     gap = log_n - beta
     log_target = gap.clamp_min(tiny).log()
     divergence = torch.where(active, log_n - entropy, torch.ones_like(entropy))
-    chi2 = torch.expm1(log_r + log_n).square().mean(-1).clamp_min(tiny)
+    # chi^2(r || u) = k sum_i (r_i - 1/k)^2 = mean over the allowed actions of (k r_i - 1)^2
+    if allowed is None:
+        chi2 = torch.expm1(log_r + log_n).square().mean(-1)
+    else:
+        ratio = where_allowed(torch.expm1(log_r + log_n.unsqueeze(-1)), allowed, 0.0)
+        chi2 = ratio.square().sum(-1) * torch.exp(-log_n)
+    chi2 = chi2.clamp_min(tiny)
     lo = torch.maximum((gap / divergence).clamp_min(tiny).log(), 0.5 * (log_target - chi2.log()))
-    lo = lo.clamp(log_floor(r.dtype) + log_n, 0.0)
+    lo = torch.maximum(lo, log_floor(r.dtype) + torch.as_tensor(log_n, dtype=r.dtype))
+    lo = lo.clamp_max(0.0)
     steps = newton_steps("softmax", r.dtype)
 
-    def solve(r: Tensor, log_target: Tensor, lo: Tensor) -> Tensor:
-        r_c = r - 1.0 / n
+    def solve(r: Tensor, log_target: Tensor, lo: Tensor, u: Tensor, log_n: Tensor) -> Tensor:
+        r_c = r - u
 
         def fn(v: Tensor) -> tuple[Tensor, Tensor]:
-            p = _mixture(v, r)
+            p = _mixture(v, r, u)
             log_p = p.log()
-            g = (log_n + torch.linalg.vecdot(p, log_p)).clamp_min(tiny)  # log n - H(p)
-            # d(log n - H)/d log(alpha) = alpha sum_i (r_i - 1/n) log p_i
+            g = (log_n + torch.linalg.vecdot(p, log_p)).clamp_min(tiny)  # log k - H(p)
+            # d(log k - H)/d log(alpha) = alpha sum_i (r_i - u_i) log p_i
             return g.log() - log_target, v.exp() * torch.linalg.vecdot(r_c, log_p) / g
 
         return bracketed_newton(fn, lo, torch.zeros_like(lo), steps)
 
-    return on_rows(active, torch.zeros_like(lo), solve, r, log_target, lo)
+    u_rows = torch.as_tensor(u, dtype=r.dtype, device=r.device).expand_as(r)
+    log_n_rows = torch.as_tensor(log_n, dtype=r.dtype, device=r.device).expand_as(lo)
+    return on_rows(active, torch.zeros_like(lo), solve, r, log_target, lo, u_rows, log_n_rows)
+
+
+def _backward_terms(
+    out: Tensor, v: Tensor, log_r: Tensor, beta: Tensor, allowed: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    r"""The parts of the implicit-function derivatives of `_BoundaryMixture`:
+    ``(r, active, alpha, 1/p, r - u, dF/dv, log p)``, each safe on masked entries (where
+    r = u = 0)."""
+    tiny = torch.finfo(log_r.dtype).tiny
+    r = log_r.exp()
+    u, _ = _uniform(allowed, r.shape[-1], r)
+    active = (-torch.linalg.vecdot(r, where_allowed(log_r, allowed, 0.0)) < beta).unsqueeze(-1)
+    alpha = v.exp().unsqueeze(-1)
+    out = where_allowed(out, allowed, 0.0)
+    inv_p = torch.exp(-out)
+    r_c = r - u
+    df_dv = -alpha * torch.linalg.vecdot(out + 1.0, r_c).unsqueeze(-1)
+    df_dv = torch.where(active & (df_dv < -tiny), df_dv, -torch.ones_like(df_dv))
+    return r, active, alpha, inv_p, r_c, df_dv, out
 
 
 class _BoundaryMixture(torch.autograd.Function):
     r"""$(z, \beta) \mapsto (\log p, v, \log r)$ with $r = \operatorname{softmax}(z)$,
-    $p = \alpha r + (1-\alpha)/n$, $v = \log\alpha$, $\mathcal H(p) = \beta$ where
-    $\mathcal H(r) < \beta$, else $p = r$, $v = 0$.
+    $p = \alpha r + (1-\alpha)u$, $v = \log\alpha$, $\mathcal H(p) = \beta$ where
+    $\mathcal H(r) < \beta$, else $p = r$, $v = 0$; u uniform on the allowed actions.
 
     Backward (implicit function theorem), with $y = \log p$ and
     $F = -\sum_i p_i y_i - \beta$:
     $\partial y_i/\partial\log r_j = \delta_{ij}\,\alpha r_i/p_i$,
-    $\partial y_i/\partial v = \alpha(r_i - 1/n)/p_i$,
+    $\partial y_i/\partial v = \alpha(r_i - u_i)/p_i$,
     $\partial F/\partial\log r_j = -(y_j + 1)\alpha r_j$,
-    $\partial F/\partial v = -\alpha\sum_i (y_i + 1)(r_i - 1/n)$,
+    $\partial F/\partial v = -\alpha\sum_i (y_i + 1)(r_i - u_i)$,
     $\partial F/\partial\beta = -1$ and $dv = -(\partial F/\partial v)^{-1}dF$; then
     the ``log_softmax`` backward. It uses only the saved inputs and outputs, with differentiable
     ops, so double backward through it is exact.
@@ -172,43 +222,37 @@ class _BoundaryMixture(torch.autograd.Function):
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(logits: Tensor, beta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        log_r = torch.log_softmax(logits, dim=-1)
-        r = log_r.exp()
-        entropy = -torch.linalg.vecdot(r, log_r)
+    def forward(
+        logits: Tensor, beta: Tensor, allowed: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        log_r, r, entropy = _entropy_terms(logits, allowed)
         active = entropy < beta
-        v = _softmax_root(log_r, r, beta, entropy, active)
-        out = torch.where(active.unsqueeze(-1), _mixture(v, r).log(), log_r)
+        v = _softmax_root(log_r, r, beta, entropy, active, allowed)
+        u, _ = _uniform(allowed, r.shape[-1], r)
+        mixed = where_allowed(_mixture(v, r, u).log(), allowed, -math.inf)
+        out = torch.where(active.unsqueeze(-1), mixed, log_r)
         return out, v, log_r
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:
-        logits, beta = inputs
+        logits, beta, allowed = inputs
         out, v, log_r = output
         ctx.mark_non_differentiable(log_r)
-        ctx.save_for_backward(logits, beta, out, v, log_r)
+        ctx.save_for_backward(logits, beta, out, v, log_r, allowed)
 
     @staticmethod
     def backward(ctx, g_out: Tensor, g_v: Tensor, _g_log_r: Tensor):
-        logits, beta, out, v, log_r = ctx.saved_tensors
+        logits, beta, out, v, log_r, allowed = ctx.saved_tensors
         if torch.is_grad_enabled():  # double backward: log r as a function of the logits
             log_r = torch.log_softmax(logits, dim=-1)
-        n = logits.shape[-1]
-        tiny = torch.finfo(logits.dtype).tiny
-        r = log_r.exp()
-        active = (-torch.linalg.vecdot(r, log_r) < beta).unsqueeze(-1)
-        alpha = v.exp().unsqueeze(-1)
+        r, active, alpha, inv_p, r_c, df_dv, out = _backward_terms(out, v, log_r, beta, allowed)
         alpha_r = alpha * r
-        inv_p = torch.exp(-out)
-        r_c = r - 1.0 / n
-        df_dv = -alpha * torch.linalg.vecdot(out + 1.0, r_c).unsqueeze(-1)
-        df_dv = torch.where(active & (df_dv < -tiny), df_dv, -torch.ones_like(df_dv))
         s = torch.linalg.vecdot(g_out, alpha * r_c * inv_p).unsqueeze(-1) + g_v.unsqueeze(-1)
         coef = torch.where(active, s / df_dv, torch.zeros_like(s))
         g_log_r = torch.where(active, g_out * alpha_r * inv_p, g_out)
         g_log_r = g_log_r + coef * (out + 1.0) * alpha_r
         g_logits = g_log_r - r * g_log_r.sum(-1, keepdim=True)
-        return g_logits, coef.squeeze(-1)
+        return g_logits, coef.squeeze(-1), None
 
 
 class _BoundaryMixtureForwardMode(_BoundaryMixture):
@@ -218,105 +262,169 @@ class _BoundaryMixtureForwardMode(_BoundaryMixture):
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:
         _BoundaryMixture.setup_context(ctx, inputs, output)
-        logits, beta = inputs
+        logits, beta, allowed = inputs
         out, v, log_r = output
-        ctx.save_for_forward(logits, beta, out, v, log_r)
+        ctx.save_for_forward(logits, beta, out, v, log_r, allowed)
 
     @staticmethod
-    def jvp(ctx, t_logits: Tensor, t_beta: Tensor | None):
+    def jvp(ctx, t_logits: Tensor, t_beta: Tensor | None, _t_allowed: None):
         """Forward mode (``torch.func.jacfwd``, ``hessian``): the same derivatives."""
-        _, beta, out, v, log_r = ctx.saved_tensors
-        n = log_r.shape[-1]
-        tiny = torch.finfo(log_r.dtype).tiny
-        r = log_r.exp()
-        active = (-torch.linalg.vecdot(r, log_r) < beta).unsqueeze(-1)
-        alpha = v.exp().unsqueeze(-1)
-        inv_p = torch.exp(-out)
-        r_c = r - 1.0 / n
+        _, beta, out, v, log_r, allowed = ctx.saved_tensors
+        r, active, alpha, inv_p, r_c, df_dv, out = _backward_terms(out, v, log_r, beta, allowed)
+        t_logits = where_allowed(t_logits, allowed, 0.0)
         t_log_r = t_logits - torch.linalg.vecdot(r, t_logits).unsqueeze(-1)
-        df_dv = -alpha * torch.linalg.vecdot(out + 1.0, r_c).unsqueeze(-1)
-        df_dv = torch.where(active & (df_dv < -tiny), df_dv, -torch.ones_like(df_dv))
         d_f = -torch.linalg.vecdot((out + 1.0) * alpha * r, t_log_r).unsqueeze(-1)
         if t_beta is not None:
             d_f = d_f - t_beta.unsqueeze(-1)
         t_v = torch.where(active, -d_f / df_dv, torch.zeros_like(d_f))
         t_out = torch.where(active, alpha * inv_p * (r * t_log_r + r_c * t_v), t_log_r)
-        return t_out, t_v.squeeze(-1), None
+        return where_allowed(t_out, allowed, 0.0), t_v.squeeze(-1), None
 
 
-def _boundary_mixture(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
-    """The exact projection: `_BoundaryMixture` on broadcast logits and bound."""
+def _boundary_mixture(
+    logits: Tensor, beta: Tensor, sizes: tuple[int, ...], allowed: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """The exact projection: `_BoundaryMixture` on broadcast logits and bound, with the mixture
+    weight per row."""
     n = logits.shape[-1]
-    beta = torch.as_tensor(min_entropy, dtype=logits.dtype, device=logits.device)
     batch = torch.broadcast_shapes(logits.shape[:-1], beta.shape)
+    if allowed is not None:
+        allowed = allowed.expand(*batch, n)
     node = _BoundaryMixture if torch.compiler.is_compiling() else _BoundaryMixtureForwardMode
-    out, _, _ = node.apply(logits.expand(*batch, n), beta.expand(batch))
-    return out
+    out, v, _ = node.apply(logits.expand(*batch, n), beta.expand(batch), allowed)
+    return out, v.exp()
 
 
-METHODS = ("mixture", "tempered")
-"""The soft-max projections: the paper's mixture with the uniform distribution (Sec. 6) and the
-tempered soft-max (the KL projection, `projection_layers.tempered`)."""
+@dataclass(frozen=True)
+class SoftmaxMethod:
+    """One soft-max projection and the rules that say where it applies.
+
+    Attributes:
+        project: ``fn(logits, beta, sizes, allowed) -> (log_probs, weight)`` on logits that are
+            ``-inf`` exactly where ``allowed`` is False (``None``: nothing masked), a tensor
+            bound and the factors' sizes; ``weight`` ``[...]`` says how far each row moved
+            (1 where the bound holds).
+        weight: the name of that weight in a policy's diagnostics.
+        exact: the variant that lands on the bound (``exact=True``), if the method has one.
+        products: whether it is defined for products of categoricals (``sizes`` with several
+            factors, Bernoulli factors).
+    """
+
+    project: Projection
+    weight: str
+    exact: Projection | None = None
+    products: bool = False
 
 
-def _check_method(method: str, exact: bool, sizes: Sequence[int] | None) -> None:
-    if method not in METHODS:
+METHODS: dict[str, SoftmaxMethod] = {
+    "tempered": SoftmaxMethod(tempered_projection, "inverse_temperature", products=True),
+    "mixture": SoftmaxMethod(_closed_form, "mixture_weight", exact=_boundary_mixture),
+}
+"""The soft-max projections by name: the tempered soft-max (the KL projection onto the bound,
+`projection_layers.tempered`) and the paper's mixture with the uniform distribution (Sec. 6),
+whose ``exact`` variant lands on the bound. A new method is one entry here."""
+
+DEFAULT_METHOD = "tempered"
+"""The soft-max projection of every layer, functional form and policy unless ``method`` says
+otherwise: on the bound, invariant to the logits' scale, defined for products."""
+
+
+def softmax_method(method: str, exact: bool = False, factors: int = 1) -> SoftmaxMethod:
+    """The entry of `METHODS` for ``method``, after checking that it applies.
+
+    Args:
+        method: a key of `METHODS`.
+        exact: whether its boundary variant is asked for.
+        factors: how many independent categoricals the distribution has (a product for > 1).
+
+    Raises:
+        ValueError: for an unknown method, ``exact=True`` with a method without an exact
+            variant, or a product with a method not defined for products.
+    """
+    spec = METHODS.get(method) if isinstance(method, str) else None
+    if spec is None:
         raise ValueError(f"method must be one of {list(METHODS)}, got {method!r}")
-    if method == "mixture" and sizes is not None and len(tuple(sizes)) > 1:
+    if factors > 1 and not spec.products:
         raise ValueError(
-            "sizes with several factors need method='tempered': the mixture of a product of "
-            "categoricals with the uniform distribution is not a product"
+            f"sizes with several factors need a method defined for products (one of "
+            f"{[k for k, v in METHODS.items() if v.products]}): method={method!r} is only "
+            "defined for a single categorical, since the mixture of a product of categoricals "
+            "with the uniform distribution is not a product"
         )
-    if exact and method != "mixture":
-        raise ValueError("exact=True applies to method='mixture' (the tempered one is exact)")
+    if exact and spec.exact is None:
+        raise ValueError(
+            f"exact=True applies to the methods with an exact variant "
+            f"({[k for k, v in METHODS.items() if v.exact is not None]}); method={method!r} "
+            "already lands on the bound"
+        )
+    return spec
+
+
+def softmax_projection_fn(method: str, exact: bool, sizes: tuple[int, ...]) -> Projection:
+    """The checked projection function of `METHODS` for these options."""
+    spec = softmax_method(method, exact, len(sizes))
+    return spec.exact if exact else spec.project
 
 
 def softmax_entropy_projection(
     logits: Tensor,
     min_entropy: float | Tensor,
     exact: bool = False,
-    method: str = "mixture",
+    method: str = DEFAULT_METHOD,
     sizes: Sequence[int] | None = None,
 ) -> Tensor:
     r"""Log-probabilities of a distribution with entropy $\ge$ ``min_entropy``, equal to
-    ``log_softmax(logits)`` where the bound holds.
+    ``log_softmax(logits)`` where the bound holds. A masked action (logit ``-inf``) keeps
+    probability 0, and the bound holds over the allowed actions.
 
     Args:
         logits: unnormalised logits ``[..., n]`` (normalised log-probabilities give the same);
-            with ``sizes``, the logits of several factors side by side.
-        min_entropy: $\beta \le \log n$; a float or a tensor broadcasting with
+            with ``sizes``, the logits of several factors side by side; ``-inf`` masks an action.
+        min_entropy: $\beta \le \log k$, k the allowed actions of a row (of each factor, summed
+            over the factors with ``sizes``); a float or a tensor broadcasting with
             ``logits[..., 0]`` (one bound per state).
         exact: ``method="mixture"`` only: the mixture weight solves $\mathcal H = \beta$, so
             that the result lies on the bound where it is active; else the closed form of Sec. 6
             (inside).
-        method: ``"mixture"`` (Sec. 6, the paper's) or ``"tempered"`` ($\operatorname{softmax}(s
-            z)$, the KL projection onto the bound: on the bound, invariant to the logits' scale).
-        sizes: ``method="tempered"`` only: the category counts of independent factors (a
-            ``MultiDiscrete`` action); the bound is on their total entropy.
+        method: a key of `METHODS`: ``"tempered"`` (the default, $\operatorname{softmax}(s z)$,
+            the KL projection onto the bound: on the bound, invariant to the logits' scale) or
+            ``"mixture"`` (Sec. 6, the paper's, with the uniform distribution on the allowed
+            actions).
+        sizes: the category counts of independent factors (a ``MultiDiscrete`` action; methods
+            defined for products only); the bound is on their total entropy.
 
     Returns:
-        Log-probabilities ``[..., n]`` (per factor with ``sizes``).
+        Log-probabilities ``[..., n]`` (per factor with ``sizes``), ``-inf`` on masked actions.
 
     Raises:
-        ValueError: for ``min_entropy`` above $\log n$ (the log of the number of joint
-            outcomes), no category dimension, an unknown method, or sizes with the mixture.
+        ValueError: for ``min_entropy`` not finite or above $\log k$, no category dimension, an
+            unknown method or an option it does not have, or no allowed action in a row.
     """
-    if logits.dim() < 1 or logits.shape[-1] < 1:
+    if logits.dim() < 1:
         raise ValueError(f"logits must have shape [..., n] with n >= 1, got {tuple(logits.shape)}")
-    _check_method(method, exact, sizes)
-    if method == "tempered":
-        return tempered_softmax_projection(logits, min_entropy, sizes)
-    check_min_entropy(min_entropy, logits.shape[-1])
-    if exact:
-        return _boundary_mixture(logits, min_entropy)
-    return _closed_form(*_entropy_terms(logits), min_entropy)
+    sizes = check_sizes(sizes, logits.shape[-1])
+    return project(softmax_projection_fn(method, exact, sizes), logits, min_entropy, sizes)[0]
+
+
+def softmax_projected(
+    fn: Projection, logits: Tensor, min_entropy: float, sizes: tuple[int, ...]
+) -> tuple[Tensor, Tensor]:
+    """``(logits, 1)`` where the bound holds in every row (the same tensor), else
+    ``project(fn, ...)``: log-probabilities and the weight of the method per row."""
+
+    def lowest(x: Tensor) -> float:
+        return softmax_min_entropy(x, sizes)
+
+    return unless_bound_holds(
+        logits, min_entropy, sizes, lowest, lambda x, b: project(fn, x, b, sizes)
+    )
 
 
 def softmax_projected_logits(
     logits: Tensor,
     min_entropy: float,
     exact: bool = False,
-    method: str = "mixture",
+    method: str = DEFAULT_METHOD,
     sizes: Sequence[int] | None = None,
 ) -> Tensor:
     r"""Logits of the projection of ``softmax(logits)``: ``logits`` itself (the same tensor) if
@@ -339,18 +447,9 @@ def softmax_projected_logits(
         ValueError: as `softmax_entropy_projection()`.
         TypeError: if ``min_entropy`` is a tensor.
     """
-    if isinstance(min_entropy, Tensor):
-        raise TypeError("min_entropy must be a float here; use softmax_entropy_projection")
-    beta = float(min_entropy)
-    _check_method(method, exact, sizes)
-    check_min_entropy(beta, logits.shape[-1] if sizes is None else math.prod(sizes))
-    if logits.numel() == 0 or softmax_min_entropy(logits, sizes) >= beta:
-        return logits
-    if method == "tempered":
-        return tempered_softmax_projection(logits, beta, sizes)
-    if exact:
-        return _boundary_mixture(logits, beta)
-    return _closed_form(*_entropy_terms(logits), beta)
+    sizes = check_sizes(sizes, logits.shape[-1])
+    fn = softmax_projection_fn(method, exact, sizes)
+    return softmax_projected(fn, logits, min_entropy, sizes)[0]
 
 
 def softmax_entropy_feasible(

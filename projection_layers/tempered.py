@@ -48,7 +48,17 @@ import torch
 from torch import Tensor
 
 from ._numerics import bracketed_newton, log_floor, on_rows
-from ._validation import as_bound, check_min_entropy, is_plain_eager
+from ._support import (
+    Projection,
+    check_sizes,
+    groups,
+    log_support,
+    project,
+    sum_factors,
+    unless_bound_holds,
+    where_allowed,
+)
+from ._validation import is_plain_eager
 
 _ACCEPT_ULPS = 8.0
 r"""A root is converged where the residual of $\log(\mathrm{KL}/\mathcal H) = \log((\log N -
@@ -65,65 +75,89 @@ Chosen from a sweep over n = 2..1000 categories, logits of scale 0.1..1e4 and bo
 within 4e-6 (its rounding); a row that does not converge keeps the feasible end of its bracket."""
 
 
-def _groups(z: Tensor, sizes: tuple[int, ...]) -> list[Tensor]:
-    """``z [..., N]`` as the factors ``[..., n_g]`` (one view for equal sizes)."""
-    if len(sizes) == 1:
-        return [z]
-    if len(set(sizes)) == 1:
-        return [z.unflatten(-1, (len(sizes), sizes[0]))]  # one [..., G, n] tensor
-    return list(torch.split(z, list(sizes), dim=-1))
+def _masks(allowed: Tensor | None, sizes: tuple[int, ...]) -> list[Tensor | None]:
+    """The factors of ``allowed`` as `groups()` splits the logits (``None`` for each without a
+    mask)."""
+    if allowed is not None:
+        return groups(allowed, sizes)
+    return [None] * (1 if len(set(sizes)) == 1 else len(sizes))
 
 
-def _moments(s: Tensor, parts: list[Tensor]) -> tuple[Tensor, Tensor, list[Tensor]]:
+def _moments(
+    s: Tensor, parts: list[Tensor], masks: list[Tensor | None]
+) -> tuple[Tensor, Tensor, list[Tensor]]:
     r"""At temperature 1/s: the total entropy $\sum_g \mathcal H(p_g)$, the total variance
-    $\sum_g \operatorname{Var}_{p_g}(z_g)$ (each ``[...]``) and the log-probabilities per part.
-    The solve calls it once per Newton step: few ops, no allocation beyond them."""
+    $\sum_g \operatorname{Var}_{p_g}(z_g)$ (each ``[...]``) and the log-probabilities per part
+    (``-inf`` on masked entries, where the parts hold 0). The solve calls it once per Newton
+    step: few ops, no allocation beyond them."""
     entropy = variance = None
     logs = []
-    for z in parts:
+    for z, allowed in zip(parts, masks, strict=True):
         scale = s.reshape(s.shape + (1,) * (z.dim() - s.dim()))
-        log_p = torch.log_softmax(scale * z, dim=-1)
+        log_p = torch.log_softmax(where_allowed(scale * z, allowed, -math.inf), dim=-1)
         p = log_p.exp()
         mean = torch.linalg.vecdot(p, z)
-        h = -torch.linalg.vecdot(p, log_p)
+        h = -torch.linalg.vecdot(p, where_allowed(log_p, allowed, 0.0))
         var = torch.linalg.vecdot(p, (z - mean.unsqueeze(-1)).square())
-        extra = h.dim() - s.dim()
-        if extra:  # equal-sized factors as one [..., G, n] tensor
-            h, var = h.sum(tuple(range(-extra, 0))), var.sum(tuple(range(-extra, 0)))
+        h, var = sum_factors(h, s.dim()), sum_factors(var, s.dim())
         entropy = h if entropy is None else entropy + h
         variance = var if variance is None else variance + var
         logs.append(log_p)
     return entropy, variance, logs
 
 
-def _ranges(parts: list[Tensor], batch: torch.Size) -> tuple[Tensor, Tensor]:
-    r"""$\sum_g\Delta_g$ and $\sum_g\Delta_g^2$ over the factors, ``[...]``."""
+def _ranges(
+    parts: list[Tensor], masks: list[Tensor | None], batch: torch.Size
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""$\sum_g\Delta_g$, $\sum_g\Delta_g^2$ ($\Delta_g$ the range of the allowed $z_g$) and
+    $\sum_g \operatorname{Var}_{u_g}(z_g)$ under the uniform distribution on the allowed
+    categories, each ``[...]``."""
     lin = torch.zeros(batch, dtype=parts[0].dtype, device=parts[0].device)
     quad = torch.zeros_like(lin)
-    for z in parts:
-        delta = z.amax(-1) - z.amin(-1)
-        extra = delta.dim() - lin.dim()
-        dims = tuple(range(-extra, 0))
-        lin = lin + (delta.sum(dims) if extra else delta)
-        quad = quad + (delta.square().sum(dims) if extra else delta.square())
-    return lin, quad
+    var_u = torch.zeros_like(lin)
+    for z, allowed in zip(parts, masks, strict=True):
+        top = where_allowed(z, allowed, -math.inf).amax(-1)
+        delta = top - where_allowed(z, allowed, math.inf).amin(-1)
+        if allowed is None:
+            var = z.var(-1, unbiased=False)
+        else:
+            k = allowed.sum(-1).to(z.dtype)
+            centred = z - (z.sum(-1) / k).unsqueeze(-1)  # z is 0 on masked entries
+            var = where_allowed(centred.square(), allowed, 0.0).sum(-1) / k
+        lin = lin + sum_factors(delta, len(batch))
+        quad = quad + sum_factors(delta.square(), len(batch))
+        var_u = var_u + sum_factors(var, len(batch))
+    return lin, quad, var_u
 
 
 def _temperature_root(
-    z: Tensor, beta: Tensor, sizes: tuple[int, ...], entropy: Tensor, active: Tensor
+    z: Tensor,
+    beta: Tensor,
+    sizes: tuple[int, ...],
+    active: Tensor,
+    allowed: Tensor | None,
 ) -> Tensor:
     """$v = \\log s$ with the total entropy of ``softmax(s z_g)`` equal to ``beta`` where
     ``active`` (else 0), never on the infeasible side. No autograd."""
     dtype = z.dtype
     tiny = torch.finfo(dtype).tiny
-    log_n = sum(math.log(n) for n in sizes)
+    log_n = log_support(allowed, sizes, z)
     gap = (log_n - beta).clamp_min(0.0)
     log_target = gap.clamp_min(tiny).log()
     steps = TEMPERED_NEWTON_STEPS.get(dtype, TEMPERED_NEWTON_STEPS[torch.float32])
     accept = _ACCEPT_ULPS * torch.finfo(dtype).eps  # |log KL - log target| of a converged root
 
-    def solve(z: Tensor, beta: Tensor, gap: Tensor, log_target: Tensor, live: Tensor) -> Tensor:
-        parts = _groups(z, sizes)
+    def solve(
+        z: Tensor,
+        beta: Tensor,
+        gap: Tensor,
+        log_target: Tensor,
+        live: Tensor,
+        allowed: Tensor | None = None,
+        log_n: float | Tensor = log_n,
+    ) -> Tensor:
+        parts = groups(z, sizes)
+        masks = _masks(allowed, sizes)
         # log(KL / H) = log((log N - beta) / beta): close to linear in log s where s is small
         # (KL ~ s^2 Var / 2) and where H is small (-log H ~ s times a logit gap); each side is
         # resolved where it is small, so a bound near 0 or near log N is found as well
@@ -131,17 +165,16 @@ def _temperature_root(
 
         def fn(v: Tensor) -> tuple[Tensor, Tensor]:
             s = v.exp()
-            h, var, _ = _moments(s, parts)
-            kl = (log_n - h).clamp_min(tiny)  # KL(p_s || uniform)
+            h, var, _ = _moments(s, parts, masks)
+            kl = (log_n - h).clamp_min(tiny)  # KL(p_s || uniform on the allowed outcomes)
             h = h.clamp_min(tiny)
             # d log KL / d log s = s (s Var) / KL and d log H / d log s = -s (s Var) / H
             return kl.log() - h.log() - log_ratio, s.square() * var * (1.0 / kl + 1.0 / h)
 
-        lin, quad = _ranges(parts, z.shape[:-1])
+        lin, quad, var_u = _ranges(parts, masks, z.shape[:-1])
         s_lo = torch.maximum(gap / lin.clamp_min(tiny), (8.0 * gap / quad.clamp_min(tiny)).sqrt())
         lo = s_lo.clamp(tiny, 1.0).log().clamp_min(log_floor(dtype))
         # the second-order guess KL ~ s^2 Var_u(z) / 2, where it is feasible
-        var_u = sum(t.var(-1, unbiased=False).reshape(*z.shape[:-1], -1).sum(-1) for t in parts)
         guess = 0.5 * ((2.0 * gap).clamp_min(tiny).log() - var_u.clamp_min(tiny).log())
         guess = guess.clamp(max=0.0)
         # a feasible guess tightens the bracket's left end; the first step starts from it
@@ -170,40 +203,46 @@ def _temperature_root(
         ok = torch.nan_to_num(fn(nudged)[0], nan=1.0) <= 0
         return torch.where(converged | (val <= tol), v, torch.where(ok, nudged, lo))
 
-    return on_rows(active, torch.zeros_like(gap), solve, z, beta, gap, log_target, active)
+    rows = (z, beta, gap, log_target, active)
+    if allowed is not None:
+        rows = (*rows, allowed, log_n)
+    return on_rows(active, torch.zeros_like(gap), solve, *rows)
 
 
 class _Temperature(torch.autograd.Function):
-    r"""$(z, \beta) \mapsto s$, the inverse temperature of the projection (1 where inactive).
+    r"""$(z, \beta) \mapsto s$, the inverse temperature of the projection (1 where inactive), for
+    logits ``z`` that are 0 where ``allowed`` is False (masked).
 
     Backward: $\bar z_i = -\bar s\, s\, p_i (z_i - m_{g(i)})/V$, $\bar\beta = -\bar s/(sV)$ where
-    active, from differentiable ops on the saved $z$ and $s$ (double backward is exact).
+    active, from differentiable ops on the saved $z$ and $s$ (double backward is exact); 0 on
+    masked entries, where $p_i = 0$.
     """
 
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(z: Tensor, beta: Tensor, sizes: tuple[int, ...]) -> Tensor:
-        parts = _groups(z, sizes)
-        entropy, _, _ = _moments(torch.ones(z.shape[:-1], dtype=z.dtype, device=z.device), parts)
+    def forward(z: Tensor, beta: Tensor, sizes: tuple[int, ...], allowed: Tensor | None) -> Tensor:
+        parts, masks = groups(z, sizes), _masks(allowed, sizes)
+        ones = torch.ones(z.shape[:-1], dtype=z.dtype, device=z.device)
+        entropy, _, _ = _moments(ones, parts, masks)
         active = entropy < beta
-        v = _temperature_root(z, beta, sizes, entropy, active)
+        v = _temperature_root(z, beta, sizes, active, allowed)
         return torch.where(active, v.exp(), torch.ones_like(v))
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:
-        z, beta, sizes = inputs
+        z, beta, sizes, allowed = inputs
         ctx.sizes = sizes
-        ctx.save_for_backward(z, beta, output)
+        ctx.save_for_backward(z, beta, output, allowed)
 
     @staticmethod
     def backward(ctx, g_s: Tensor):
-        z, beta, s = ctx.saved_tensors
+        z, beta, s, allowed = ctx.saved_tensors
         sizes = ctx.sizes
-        parts = _groups(z, sizes)
-        entropy_1, _, _ = _moments(torch.ones_like(s), parts)
+        parts, masks = groups(z, sizes), _masks(allowed, sizes)
+        entropy_1, _, _ = _moments(torch.ones_like(s), parts, masks)
         active = entropy_1 < beta
-        _, var, logs = _moments(s, parts)
+        _, var, logs = _moments(s, parts, masks)
         # where s V vanishes (a bound at log N: the uniform distribution for any logits) the
         # derivatives are 0; safe operands keep the unselected branch finite
         live = active & (s * var > torch.finfo(z.dtype).tiny ** 0.5)
@@ -217,25 +256,32 @@ class _Temperature(torch.autograd.Function):
             p = log_p.exp()
             centred = part - torch.linalg.vecdot(p, part).unsqueeze(-1)
             grads.append(coef.reshape(s.shape + (1,) * (part.dim() - s.dim())) * p * centred)
-        if len(sizes) == 1:
-            g_z = grads[0]
-        elif len(set(sizes)) == 1:
-            g_z = grads[0].flatten(-2)  # back from [..., G, n]
-        else:
-            g_z = torch.cat(grads, dim=-1)
-        return g_z, g_beta, None
+        return _side_by_side(grads, sizes), g_beta, None, None
 
 
-def _check_sizes(sizes: Sequence[int] | None, n: int) -> tuple[int, ...]:
-    if sizes is None:
-        return (n,)
-    sizes = tuple(int(k) for k in sizes)
-    if not sizes or any(k < 1 for k in sizes) or sum(sizes) != n:
-        raise ValueError(
-            f"sizes must be positive category counts summing to the last dimension {n}, got "
-            f"{list(sizes)}"
-        )
-    return sizes
+def _side_by_side(parts: list[Tensor], sizes: tuple[int, ...]) -> Tensor:
+    """The inverse of `groups()`: the factors' entries ``[..., N]``."""
+    if len(sizes) == 1:
+        return parts[0]
+    if len(set(sizes)) == 1:
+        return parts[0].flatten(-2)  # back from [..., G, n]
+    return torch.cat(parts, dim=-1)
+
+
+def tempered_projection(
+    logits: Tensor, beta: Tensor, sizes: tuple[int, ...], allowed: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    r"""``(log softmax(s z_g) side by side, s)``: the tempered projection and its inverse
+    temperature per row, for logits that are ``-inf`` exactly where ``allowed`` is False (the
+    `projection_layers.softmax.METHODS` entry; the public forms check their arguments first)."""
+    z = where_allowed(logits, allowed, 0.0)
+    batch = torch.broadcast_shapes(z.shape[:-1], beta.shape)
+    if allowed is not None:
+        allowed = allowed.expand(*batch, z.shape[-1])
+    s = _Temperature.apply(z.expand(*batch, z.shape[-1]), beta.expand(batch), sizes, allowed)
+    scaled = where_allowed(s.unsqueeze(-1) * z, allowed, -math.inf)
+    log_p = [torch.log_softmax(t, dim=-1) for t in groups(scaled, sizes)]
+    return _side_by_side(log_p, sizes), s
 
 
 def tempered_temperature(
@@ -244,21 +290,18 @@ def tempered_temperature(
     r"""The inverse temperature $s \in (0, 1]$ of the tempered projection, per row ``[...]``.
 
     Args:
-        logits: ``[..., N]``; with ``sizes``, the factors' logits side by side.
-        min_entropy: $\beta \le \sum_g \log n_g$, float or tensor broadcasting with
-            ``logits[..., 0]``.
+        logits: ``[..., N]``; with ``sizes``, the factors' logits side by side; ``-inf`` marks a
+            masked action.
+        min_entropy: $\beta \le \sum_g \log k_g$ ($k_g$ the allowed categories of factor g),
+            float or tensor broadcasting with ``logits[..., 0]``.
         sizes: the factors' category counts (default: one factor of N).
 
     Returns:
-        $s$: 1 where the bound holds, else the root of $\sum_g\mathcal H(\operatorname{softmax}(s
-        z_g)) = \beta$.
+        The inverse temperature per row ``[...]``, 1 where the bound holds, else the root $s$
+            of $\sum_g\mathcal H(\operatorname{softmax}(s z_g)) = \beta$.
     """
-    sizes = _check_sizes(sizes, logits.shape[-1])
-    check_min_entropy(min_entropy, math.prod(sizes))
-    beta = as_bound(min_entropy, logits)
-    batch = torch.broadcast_shapes(logits.shape[:-1], beta.shape)
-    z = logits.expand(*batch, logits.shape[-1])
-    return _Temperature.apply(z, beta.expand(batch), sizes)
+    sizes = check_sizes(sizes, logits.shape[-1])
+    return project(tempered_projection, logits, min_entropy, sizes)[1]
 
 
 def tempered_softmax_projection(
@@ -266,51 +309,93 @@ def tempered_softmax_projection(
 ) -> Tensor:
     r"""Log-probabilities of the tempered soft-max $\operatorname{softmax}(s z_g)$ of every factor,
     side by side ``[..., N]``, with total entropy $\ge \beta$, on the bound where it is active and
-    ``log_softmax(logits)`` (per factor) where it holds.
+    ``log_softmax(logits)`` (per factor) where it holds. A masked action (logit ``-inf``) keeps
+    probability 0.
 
     Args:
         logits: ``[..., N]`` (or log-probabilities: the result is the same).
-        min_entropy: $\beta \le \sum_g\log n_g$.
+        min_entropy: $\beta \le \sum_g\log k_g$, $k_g$ the allowed categories of factor g.
         sizes: the factors' category counts (``MultiDiscrete``); default one factor.
 
     Raises:
-        ValueError: for a bound above $\sum_g \log n_g$ or sizes that do not sum to N.
+        ValueError: for a bound that is not finite or above $\sum_g \log k_g$, or sizes that do
+            not sum to N.
     """
-    sizes = _check_sizes(sizes, logits.shape[-1])
-    s = tempered_temperature(logits, min_entropy, sizes)
-    scaled = s.unsqueeze(-1) * logits
-    parts = [torch.log_softmax(t, dim=-1) for t in _groups(scaled, sizes)]
-    if len(parts) == 1:
-        return parts[0] if len(sizes) == 1 else parts[0].flatten(-2)
-    return torch.cat(parts, dim=-1)
+    sizes = check_sizes(sizes, logits.shape[-1])
+    return project(tempered_projection, logits, min_entropy, sizes)[0]
+
+
+def _bernoulli_pairs(logits: Tensor) -> Tensor:
+    """Each Bernoulli logit x as the two-category logits (0, x), side by side ``[..., 2n]``; a
+    certain bit (x = +inf) as (-inf, 0), so that its impossible outcome is a masked category."""
+    certain = torch.isposinf(logits)
+    zero = torch.zeros_like(logits)
+    first = torch.where(certain, -math.inf, zero)
+    return torch.stack([first, torch.where(certain, zero, logits)], dim=-1).flatten(-2)
+
+
+def bernoulli_projection(
+    fn: Projection, logits: Tensor, min_entropy: float | Tensor
+) -> tuple[Tensor, Tensor]:
+    r"""``(projected logits, weight)`` of independent Bernoulli factors by a soft-max projection
+    ``fn`` of their two-category pairs: each bit's log-odds $\log p_1 - \log p_0$ after it (the
+    tempered one gives $s x$); a certain bit (x = +-inf) stays certain and passes no gradient."""
+    pairs = _bernoulli_pairs(logits)
+    log_p, weight = project(fn, pairs, min_entropy, (2,) * logits.shape[-1])
+    log_p = log_p.unflatten(-1, (-1, 2))
+    return log_p[..., 1] - log_p[..., 0], weight
 
 
 def bernoulli_temperature(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
     r"""The shared inverse temperature $s \in (0, 1]$ of `tempered_bernoulli_projection()`, per
     row ``[...]``: 1 where the total entropy of the Bernoulli factors with logits ``[..., n]`` is
     at least $\beta \le n\log 2$, else the root of $\sum_k \mathcal H(\sigma(s x_k)) = \beta$
-    (each factor the two-category soft-max of $(0, x_k)$).
+    (each factor the two-category soft-max of $(0, x_k)$; a bit with logit $\pm\infty$ is
+    certain, has entropy 0 and lowers the limit by $\log 2$).
 
     Raises:
-        ValueError: for a bound above $n\log 2$.
+        ValueError: for a bound that is not finite or above $k\log 2$, k the bits that are not
+            certain.
     """
-    pairs = torch.stack([torch.zeros_like(logits), logits], dim=-1).flatten(-2)
-    return tempered_temperature(pairs, min_entropy, (2,) * logits.shape[-1])
+    return bernoulli_projection(tempered_projection, logits, min_entropy)[1]
 
 
 def tempered_bernoulli_projection(logits: Tensor, min_entropy: float | Tensor) -> Tensor:
     r"""Logits $s x$ of independent Bernoulli factors with logits ``x [..., n]`` (``MultiBinary``),
     tempered with one shared $s$ so that the total entropy is $\ge \beta$ (on the bound where it
-    is active; ``logits`` unchanged where it holds).
+    is active; ``logits`` unchanged where it holds). A bit with logit $\pm\infty$ (masked) stays
+    certain.
 
     Args:
         logits: Bernoulli logits ``[..., n]`` (the log-odds of each bit).
-        min_entropy: $\beta \le n\log 2$.
+        min_entropy: $\beta \le k\log 2$, k the bits that are not certain.
 
     Raises:
-        ValueError: for a bound above $n\log 2$.
+        ValueError: for a bound that is not finite or above $k\log 2$.
     """
-    return bernoulli_temperature(logits, min_entropy).unsqueeze(-1) * logits
+    return bernoulli_projection(tempered_projection, logits, min_entropy)[0]
+
+
+def bernoulli_lowest_entropy(logits: Tensor) -> float:
+    """The smallest total entropy of the Bernoulli factors over the rows of ``logits [..., n]``,
+    as a float, without gradient: the bound test of `bernoulli_projected_logits()`."""
+    x = logits.detach() if logits.requires_grad else logits
+    return bernoulli_entropy(x).min().item()
+
+
+def bernoulli_projected(
+    fn: Projection, logits: Tensor, min_entropy: float
+) -> tuple[Tensor, Tensor]:
+    """``(logits, 1)`` where the bound holds in every row (the same tensor), else
+    `bernoulli_projection()`: the per-step form, with the weight of the method per row."""
+    sizes = (2,) * logits.shape[-1]
+    return unless_bound_holds(
+        logits,
+        min_entropy,
+        sizes,
+        bernoulli_lowest_entropy,
+        lambda x, b: bernoulli_projection(fn, x, b),
+    )
 
 
 def bernoulli_projected_logits(logits: Tensor, min_entropy: float) -> Tensor:
@@ -329,22 +414,17 @@ def bernoulli_projected_logits(logits: Tensor, min_entropy: float) -> Tensor:
         min_entropy: $\beta \le n\log 2$, one float for every row.
 
     Raises:
-        ValueError: for a bound above $n\log 2$.
+        ValueError: for a bound that is not finite or above the largest entropy.
         TypeError: if ``min_entropy`` is a tensor.
     """
-    if isinstance(min_entropy, Tensor):
-        raise TypeError("min_entropy must be a float here; use tempered_bernoulli_projection")
-    beta = float(min_entropy)
-    check_min_entropy(beta, 2 ** logits.shape[-1])
-    if logits.numel() == 0:
-        return logits
-    x = logits.detach() if logits.requires_grad else logits
-    if bernoulli_entropy(x).min().item() >= beta:
-        return logits
-    return tempered_bernoulli_projection(logits, beta)
+    return bernoulli_projected(tempered_projection, logits, min_entropy)[0]
 
 
 def bernoulli_entropy(logits: Tensor) -> Tensor:
     r"""Total entropy of independent Bernoulli factors with logits ``[..., n]``, ``[...]``:
-    $\sum_k [\operatorname{softplus}(x_k) - x_k\sigma(x_k)]$, finite for any logits."""
-    return (torch.nn.functional.softplus(logits) - logits * torch.sigmoid(logits)).sum(-1)
+    $\sum_k [\operatorname{softplus}(x_k) - x_k\sigma(x_k)]$, finite for any logits; a certain
+    bit ($x_k = \pm\infty$) adds 0 (and passes no gradient)."""
+    certain = torch.isinf(logits)
+    x = torch.where(certain, 0.0, logits)
+    h = torch.nn.functional.softplus(x) - x * torch.sigmoid(x)
+    return torch.where(certain, 0.0, h).sum(-1)

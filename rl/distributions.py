@@ -18,7 +18,7 @@ override of it) gets the bound, as long as it calls ``self.action_dist.proba_dis
 |---|---|---|
 | ``Box`` | ``DiagGaussian...`` | Prop. 2 on the log-std, $\log\sigma_i + \max(0, -h)/d$ (Eq. 5) |
 | ``Box``, ``use_sde=True`` | ``StateDependentNoise...`` | Prop. 2 per state on gSDE's std |
-| ``Discrete`` | ``Categorical...`` | the mixture of Sec. 6, or the tempered soft-max |
+| ``Discrete`` | ``Categorical...`` | the tempered soft-max, or the mixture of Sec. 6 |
 | ``MultiDiscrete`` | ``MultiCategorical...`` | tempered, one temperature for all factors |
 | ``MultiBinary`` | ``Bernoulli...`` | tempered Bernoulli logits, one temperature |
 
@@ -72,14 +72,10 @@ from projection_layers import (
     SoftmaxEntropyProjection,
 )
 from projection_layers.functional import (
-    METHODS,
+    DEFAULT_METHOD,
     bernoulli_entropy,
-    bernoulli_projected_logits,
-    bernoulli_temperature,
     gaussian_entropy_log_std,
     softmax_entropy,
-    softmax_projected_logits,
-    tempered_temperature,
 )
 
 __all__ = [
@@ -294,13 +290,30 @@ class ProjectedStateDependentNoiseDistribution(
         return self.entropy_unprojected_
 
 
-class ProjectedCategoricalDistribution(ProjectedDistribution, CategoricalDistribution):
+class _ProjectedSoftmaxDistribution(ProjectedDistribution):
+    """What the soft-max and Bernoulli distributions share: the logits go through the layer's
+    per-step form, which also gives the method's weight per state for the diagnostics."""
+
+    projection: SoftmaxEntropyProjection | BernoulliEntropyProjection
+
+    def _project(self, action_logits: th.Tensor) -> th.Tensor:
+        logits, weight = self.projection.projected(action_logits)
+        self.logits_unprojected = action_logits
+        self.projection_weight = weight.detach()
+        return logits
+
+    def _diagnostics(self) -> dict[str, th.Tensor]:
+        return {self.projection.weight_name: self.projection_weight}
+
+
+class ProjectedCategoricalDistribution(_ProjectedSoftmaxDistribution, CategoricalDistribution):
     r"""SB3's ``CategoricalDistribution(action_dim)`` whose logits go through
-    [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection] (Sec. 6): the mixture
-    $\alpha r + (1-\alpha)/n$, $\alpha = (\log n - \beta)/(\log n - \mathcal H(r))$, or, with
-    ``method="tempered"``, $\operatorname{softmax}(s z)$ on the bound. One cheap bound test per call
-    ([`softmax_projected_logits()`][projection_layers.softmax.softmax_projected_logits]); the
-    layer runs only where the bound binds in some state.
+    [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection]: the tempered soft-max
+    $\operatorname{softmax}(s z)$ on the bound (the default), or, with ``method="mixture"``, the
+    mixture of Sec. 6, $\alpha r + (1-\alpha)/n$, $\alpha = (\log n - \beta)/(\log n -
+    \mathcal H(r))$. One cheap bound test per call (the layer's
+    [`projected()`][projection_layers.SoftmaxEntropyProjection]); the projection runs
+    only where the bound binds in some state.
     """
 
     projection: SoftmaxEntropyProjection
@@ -316,13 +329,7 @@ class ProjectedCategoricalDistribution(ProjectedDistribution, CategoricalDistrib
         Returns:
             ``self``, holding the new ``torch.distributions.Categorical``.
         """
-        proj = self.projection
-        beta = proj.min_entropy
-        logits = action_logits
-        if beta > 0.0:  # every soft-max distribution has entropy >= 0
-            logits = softmax_projected_logits(action_logits, beta, proj.exact, proj.method)
-        self.logits_unprojected = action_logits
-        self.distribution = Categorical(logits=logits)
+        self.distribution = Categorical(logits=self._project(action_logits))
         return self
 
     def unprojected_entropy(self) -> th.Tensor:
@@ -330,21 +337,12 @@ class ProjectedCategoricalDistribution(ProjectedDistribution, CategoricalDistrib
 
     def _diagnostics(self) -> dict[str, th.Tensor]:
         logits = self.logits_unprojected
-        out = {"logit_spread": logits.amax(-1) - logits.amin(-1)}
-        if self.projection.method == "tempered":
-            out["inverse_temperature"] = tempered_temperature(logits, self.min_entropy)
-        else:  # p = alpha r + (1 - alpha) / n, read at the most likely action
-            n = logits.shape[-1]
-            top = logits.argmax(-1, keepdim=True)
-            r_top = th.softmax(logits, -1).gather(-1, top).squeeze(-1)
-            p_top = self.distribution.probs.gather(-1, top).squeeze(-1)
-            gap = r_top - 1.0 / n
-            alpha = (p_top - 1.0 / n) / th.where(gap > 0, gap, th.ones_like(gap))
-            out["mixture_weight"] = th.where(gap > 0, alpha, th.ones_like(alpha))
-        return out
+        return {"logit_spread": logits.amax(-1) - logits.amin(-1), **super()._diagnostics()}
 
 
-class ProjectedMultiCategoricalDistribution(ProjectedDistribution, MultiCategoricalDistribution):
+class ProjectedMultiCategoricalDistribution(
+    _ProjectedSoftmaxDistribution, MultiCategoricalDistribution
+):
     r"""SB3's ``MultiCategoricalDistribution(action_dims)`` (``MultiDiscrete``) whose factors are
     tempered with one shared temperature, $p_g = \operatorname{softmax}(s z_g)$: the KL projection
     of the product onto $\sum_g \mathcal H(p_g) \ge \beta$ (see
@@ -364,28 +362,16 @@ class ProjectedMultiCategoricalDistribution(ProjectedDistribution, MultiCategori
         Returns:
             ``self``, holding the new list of ``torch.distributions.Categorical``.
         """
-        proj = self.projection
-        beta = proj.min_entropy
-        logits = action_logits
-        if beta > 0.0:
-            logits = softmax_projected_logits(
-                action_logits, beta, method=proj.method, sizes=proj.sizes
-            )
-        self.logits_unprojected = action_logits
-        self.distribution = [
-            Categorical(logits=split) for split in th.split(logits, list(proj.sizes), dim=1)
-        ]
+        logits = self._project(action_logits)
+        sizes = list(self.projection.sizes)
+        self.distribution = [Categorical(logits=split) for split in th.split(logits, sizes, dim=1)]
         return self
 
     def unprojected_entropy(self) -> th.Tensor:
         return softmax_entropy(self.logits_unprojected, self.projection.sizes)
 
-    def _diagnostics(self) -> dict[str, th.Tensor]:
-        s = tempered_temperature(self.logits_unprojected, self.min_entropy, self.projection.sizes)
-        return {"inverse_temperature": s}
 
-
-class ProjectedBernoulliDistribution(ProjectedDistribution, BernoulliDistribution):
+class ProjectedBernoulliDistribution(_ProjectedSoftmaxDistribution, BernoulliDistribution):
     r"""SB3's ``BernoulliDistribution(action_dims)`` (``MultiBinary``) whose logits are tempered
     with one shared $s$, $x \mapsto s x$, so that the bits' total entropy is at least $\beta$
     ([`BernoulliEntropyProjection`][projection_layers.BernoulliEntropyProjection]).
@@ -404,21 +390,11 @@ class ProjectedBernoulliDistribution(ProjectedDistribution, BernoulliDistributio
         Returns:
             ``self``, holding the new ``torch.distributions.Bernoulli``.
         """
-        beta = self.projection.min_entropy
-        logits = action_logits
-        if beta > 0.0:
-            logits = bernoulli_projected_logits(action_logits, beta)
-        self.logits_unprojected = action_logits
-        self.distribution = Bernoulli(logits=logits)
+        self.distribution = Bernoulli(logits=self._project(action_logits))
         return self
 
     def unprojected_entropy(self) -> th.Tensor:
         return bernoulli_entropy(self.logits_unprojected)
-
-    def _diagnostics(self) -> dict[str, th.Tensor]:
-        return {
-            "inverse_temperature": bernoulli_temperature(self.logits_unprojected, self.min_entropy)
-        }
 
 
 _PROJECTED: dict[type[Distribution], type[ProjectedDistribution]] = {
@@ -433,31 +409,20 @@ _PROJECTED: dict[type[Distribution], type[ProjectedDistribution]] = {
 def _projection_layer(
     dist: Distribution, min_entropy: float, softmax_method: str | None, exact: bool
 ) -> nn.Module:
-    if softmax_method is not None and softmax_method not in METHODS:
-        raise ValueError(f"softmax_method must be one of {list(METHODS)}, got {softmax_method!r}")
     if isinstance(dist, DiagGaussianDistribution | StateDependentNoiseDistribution):
         return GaussianEntropyProjection(min_entropy)  # softmax_method and exact do not apply
-    if isinstance(dist, CategoricalDistribution):
-        if softmax_method is None:
-            raise ValueError("softmax_method is required for a Categorical distribution")
-        return SoftmaxEntropyProjection(min_entropy, exact=exact, method=softmax_method)
-    name = type(dist).__name__
-    if softmax_method == "mixture":
+    method = DEFAULT_METHOD if softmax_method is None else softmax_method
+    try:  # the layer checks the options; the message names the policy's keyword
+        if isinstance(dist, CategoricalDistribution):
+            return SoftmaxEntropyProjection(min_entropy, exact=exact, method=method)
+        if isinstance(dist, MultiCategoricalDistribution):
+            sizes = [int(n) for n in dist.action_dims]
+            return SoftmaxEntropyProjection(min_entropy, exact=exact, method=method, sizes=sizes)
+        return BernoulliEntropyProjection(min_entropy, method=method, exact=exact)
+    except ValueError as err:
         raise ValueError(
-            f"softmax_method='mixture' is only defined for a single categorical (Discrete), "
-            f"not for the {name} of a product action space: the mixture of a product of "
-            "distributions with the uniform one is not a product; use softmax_method='tempered' "
-            "(or None, which means it here)"
-        )
-    if exact:
-        raise ValueError(
-            f"exact=True applies to softmax_method='mixture' (Discrete) only; the tempered "
-            f"projection of a {name} already lands on the bound"
-        )
-    if isinstance(dist, MultiCategoricalDistribution):
-        sizes = [int(n) for n in dist.action_dims]
-        return SoftmaxEntropyProjection(min_entropy, method="tempered", sizes=sizes)
-    return BernoulliEntropyProjection(min_entropy)
+            f"softmax_method={softmax_method!r}, exact={exact} for a {type(dist).__name__}: {err}"
+        ) from None
 
 
 def projected_distribution(
@@ -478,10 +443,11 @@ def projected_distribution(
             ``BernoulliDistribution``, of exactly these classes (as ``make_proba_distribution``
             builds them), or a `ProjectedDistribution`.
         min_entropy: $\beta$ in nats.
-        softmax_method: ``CategoricalDistribution``: ``"mixture"`` or ``"tempered"`` (required);
-            the products (``MultiCategorical``, ``Bernoulli``): ``None`` or ``"tempered"``, the
-            only projection defined for them; Gaussians: ignored.
-        exact: ``softmax_method="mixture"`` only (see
+        softmax_method: the soft-max projection, a key of
+            [`METHODS`][projection_layers.softmax.METHODS] (``None``: the default,
+            ``"tempered"``); the products (``MultiCategorical``, ``Bernoulli``) take only the
+            methods defined for products; Gaussians: ignored.
+        exact: the method's exact variant (``"mixture"`` only, see
             [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection]); ignored for
             Gaussians.
 
@@ -490,7 +456,8 @@ def projected_distribution(
 
     Raises:
         ValueError: for another distribution class, a squashed gSDE distribution, or a soft-max
-            method that does not apply.
+            method or option that does not apply (the layer's message, naming
+            ``softmax_method``).
     """
     if isinstance(dist, ProjectedDistribution):
         return dist

@@ -30,8 +30,8 @@ Any other ``ActorCriticPolicy`` subclass gets the projection from `projected_pol
 The bound $\beta$ is a float64 buffer of the projection layer ``action_projection`` (saved, loaded
 and moved with the policy, not a parameter), exposed as the float property `min_entropy`.
 
-`DEFAULT_SOFTMAX_METHOD` is the projection of ``Discrete`` policies unless ``softmax_method``
-says otherwise; products of categoricals and Bernoullis always use the tempered one.
+`DEFAULT_SOFTMAX_METHOD` is the soft-max projection unless ``softmax_method`` says otherwise; the
+policy passes ``softmax_method`` and ``exact`` to its projection layer, which checks them.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ from stable_baselines3.common.policies import (
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
-from projection_layers.functional import METHODS, gaussian_entropy_log_std
+from projection_layers.functional import DEFAULT_METHOD, gaussian_entropy_log_std
 from rl.distributions import (
     ProjectedDiagGaussianDistribution,  # noqa: F401  (importable from here, as before)
     ProjectedDistribution,
@@ -71,10 +71,11 @@ __all__ = [
     "projected_policy_class",
 ]
 
-DEFAULT_SOFTMAX_METHOD = "tempered"
-r"""The soft-max projection of ``Discrete`` policies when ``softmax_method`` is not given (and
-``exact`` is not set): the tempered soft-max $\operatorname{softmax}(s z)$, the KL projection onto
-the bound (see [`tempered`][projection_layers.tempered]). On BitFlip the paper's mixture with the
+DEFAULT_SOFTMAX_METHOD = DEFAULT_METHOD
+r"""The soft-max projection when ``softmax_method`` is not given, the layers' default
+([`DEFAULT_METHOD`][projection_layers.softmax.DEFAULT_METHOD]): the tempered soft-max
+$\operatorname{softmax}(s z)$, the KL projection onto the bound (see
+[`tempered`][projection_layers.tempered]). On BitFlip the paper's mixture with the
 uniform distribution (Sec. 6, ``softmax_method="mixture"``) lets the soft-max behind it saturate
 while the bound holds, and PPO-Inq collapses when the bound is released; the tempered projection
 is invariant to the logits' scale and does not (see the Fig. 2 results). It costs more per call
@@ -164,22 +165,6 @@ def default_entropy_start(action_space: spaces.Space, log_std: th.Tensor | None 
     return float(gaussian_entropy_log_std(log_std.detach().double()))
 
 
-def _resolve_softmax_method(
-    action_space: spaces.Space, softmax_method: str | None, exact: bool = False
-) -> str | None:
-    if softmax_method is not None and softmax_method not in METHODS:
-        raise ValueError(
-            f"softmax_method must be one of {list(METHODS)} or None, got {softmax_method!r}"
-        )
-    if isinstance(action_space, spaces.Discrete):
-        if softmax_method is None:  # exact=True is a variant of the mixture
-            return "mixture" if exact else DEFAULT_SOFTMAX_METHOD
-        return softmax_method
-    if isinstance(action_space, spaces.MultiDiscrete | spaces.MultiBinary):
-        return "tempered" if softmax_method is None else softmax_method
-    return softmax_method  # Box: not used
-
-
 class ProjectedPolicyMixin:
     r"""Makes an SB3 ``ActorCriticPolicy`` subclass satisfy $\mathcal H(\pi(\cdot|s)) \ge \beta$
     (Eq. 7) in every state; list it first among the bases:
@@ -213,14 +198,13 @@ class ProjectedPolicyMixin:
             with the uniform distribution, Sec. 6) or ``"tempered"``
             ($\operatorname{softmax}(s z)$, the KL projection onto the bound, which cannot
             saturate behind a mixture; see [`tempered`][projection_layers.tempered]); ``None``:
-            `DEFAULT_SOFTMAX_METHOD` (tempered), or the mixture with ``exact=True``.
-            ``MultiDiscrete``/``MultiBinary``: ``None`` or ``"tempered"``, the only one defined
-            for products (``"mixture"`` raises). ``Box``: not used.
-        exact: ``Discrete`` with the mixture only: mix so that the entropy lands exactly on the
-            bound where it is active (``SoftmaxEntropyProjection(exact=True)``) instead of the
-            closed form of Sec. 6, which lands inside; ``True`` raises for ``MultiDiscrete`` and
-            ``MultiBinary``. (For ``Box`` Prop. 2 is already on the boundary; the flag changes
-            nothing there.)
+            `DEFAULT_SOFTMAX_METHOD` (tempered).
+            ``MultiDiscrete``/``MultiBinary``: the methods defined for products (the tempered
+            one; ``"mixture"`` raises). ``Box``: not used.
+        exact: with ``softmax_method="mixture"`` only: mix so that the entropy lands exactly on
+            the bound where it is active (``SoftmaxEntropyProjection(exact=True)``) instead of
+            the closed form of Sec. 6, which lands inside; with another method it raises. (For
+            ``Box`` Prop. 2 is already on the boundary; the flag changes nothing there.)
         **kwargs: keyword arguments of the base policy (``net_arch``, ``activation_fn``,
             ``ortho_init``, ``log_std_init``, ``use_sde``, ``features_extractor_class``, ...);
             ``squash_output=True`` is rejected (see [`rl.distributions`][rl.distributions]).
@@ -248,7 +232,7 @@ class ProjectedPolicyMixin:
         **kwargs: Any,
     ) -> None:
         _check_action_space(action_space)
-        method = _resolve_softmax_method(action_space, softmax_method, exact)
+        method = DEFAULT_SOFTMAX_METHOD if softmax_method is None else softmax_method
         super().__init__(observation_space, action_space, lr_schedule, *args, **kwargs)  # type: ignore[call-arg]
         if min_entropy is None:
             min_entropy = default_entropy_end(action_space, getattr(self, "log_std_init", 0.0))

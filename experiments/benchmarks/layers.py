@@ -109,7 +109,9 @@ CASES: list[Case] = [
         "softmax",
         False,
         lambda batch, n, gen: (torch.randn(batch, max(n, 2), generator=gen) * 3,),
-        lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1])),),
+        lambda z: (
+            PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1]), method="mixture"),
+        ),
         lambda z: (torch.log_softmax(z, -1),),
     ),
     Case(
@@ -130,8 +132,10 @@ CASES: list[Case] = [
         "softmax exact",
         False,
         lambda batch, n, gen: (torch.randn(batch, max(n, 2), generator=gen) * 3,),
-        lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1]), exact=True),),
-        lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1])),),
+        lambda z: (PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1]), True, "mixture"),),
+        lambda z: (
+            PF.softmax_entropy_projection(z, 0.5 * math.log(z.shape[-1]), method="mixture"),
+        ),
     ),
 ]
 

@@ -49,7 +49,8 @@ METHODS: dict[str, str] = {
     "a_exact": "(a) f∘g, exact projection",
     "b_exact": "(b) projected gradient, exact projection",
 }
-"""Method key -> label; ``*_exact`` use ``SoftmaxEntropyProjection(beta, exact=True)``."""
+"""Method key -> label; all use the mixture of Sec. 6, ``*_exact`` its exact variant
+(``SoftmaxEntropyProjection(beta, exact=True, method="mixture")``)."""
 
 
 @dataclass
@@ -214,7 +215,7 @@ def _solve(
     The rows are independent (the loss is their sum; Adam and SGD act per coordinate), so this
     is the same as solving each problem alone.
     """
-    proj = SoftmaxEntropyProjection(cfg.beta, exact=method.endswith("exact"))
+    proj = SoftmaxEntropyProjection(cfg.beta, exact=method.endswith("exact"), method="mixture")
     composed = method.startswith("a")
     z = (z0.clone() if composed else proj(z0).detach()).requires_grad_(True)
     opt = _optimizer(cfg, [z])

@@ -40,8 +40,11 @@ LAYERS = {
         lambda: (_gaussian_inputs(True)[1],),
     ),
     "entropy equality": (GaussianEntropyProjection(1.5, equality=True), lambda: (_logits()[0],)),
-    "softmax": (SoftmaxEntropyProjection(0.5 * math.log(5)), _logits),
-    "softmax exact": (SoftmaxEntropyProjection(0.5 * math.log(5), exact=True), _logits),
+    "softmax": (SoftmaxEntropyProjection(0.5 * math.log(5), method="mixture"), _logits),
+    "softmax exact": (
+        SoftmaxEntropyProjection(0.5 * math.log(5), exact=True, method="mixture"),
+        _logits,
+    ),
     "softmax tempered": (SoftmaxEntropyProjection(0.5 * math.log(5), method="tempered"), _logits),
     "softmax tempered product": (
         SoftmaxEntropyProjection(1.0, method="tempered", sizes=(2, 3)),
@@ -85,7 +88,7 @@ def test_layer_compiles_with_fullgraph_and_matches_eager(name):
 
 
 def test_the_bound_is_a_graph_input_not_a_constant():
-    layer = SoftmaxEntropyProjection(0.2)
+    layer = SoftmaxEntropyProjection(0.2, method="mixture")
     compiled = torch.compile(layer, fullgraph=True, backend="aot_eager")
     (logits,) = _logits()
     compiled(logits)

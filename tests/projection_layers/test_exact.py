@@ -47,7 +47,7 @@ def test_softmax_lands_on_the_bound_and_keeps_feasible_rows(n, seed, scale, frac
     gen = torch.Generator().manual_seed(seed)
     logits = (torch.randn(32, n, generator=gen, dtype=torch.float64) * scale).to(dtype)
     beta = frac * math.log(n)
-    log_p = PF.softmax_entropy_projection(logits, beta, exact=True)
+    log_p = PF.softmax_entropy_projection(logits, beta, exact=True, method="mixture")
     assert log_p.dtype == dtype and torch.isfinite(log_p).all()
     entropy = _entropy64(log_p)
     tol = _boundary_tol(dtype, n)
@@ -62,14 +62,16 @@ def test_softmax_lands_on_the_bound_and_keeps_feasible_rows(n, seed, scale, frac
     ref = torch.log_softmax(logits, -1)[~active]
     assert ((log_p[~active] - ref).abs() <= 8 * ulp).all()
     # the exact weight is at least the closed form's, so the entropy is at most the closed form's
-    closed = _entropy64(PF.softmax_entropy_projection(logits, beta))
+    closed = _entropy64(PF.softmax_entropy_projection(logits, beta, method="mixture"))
     assert (entropy[active] <= closed[active] + tol).all()
 
 
 def test_softmax_closed_form_is_inside_and_exact_is_not():
     logits = torch.tensor([[5.0, 0.0, -1.0, 0.0]], dtype=torch.float64)
-    closed = PF.softmax_entropy(PF.softmax_entropy_projection(logits, 1.0))
-    exact = PF.softmax_entropy(PF.softmax_entropy_projection(logits, 1.0, exact=True))
+    closed = PF.softmax_entropy(PF.softmax_entropy_projection(logits, 1.0, method="mixture"))
+    exact = PF.softmax_entropy(
+        PF.softmax_entropy_projection(logits, 1.0, exact=True, method="mixture")
+    )
     assert closed.item() > 1.0 + 1e-3
     assert exact.item() == pytest.approx(1.0, abs=1e-14)
 
@@ -86,7 +88,7 @@ def test_softmax_extremes_are_finite(dtype):
             torch.full((4,), log_n - offset, dtype=dtype),  # near log n
             (h + offset + 4 * ulp).clamp_max(log_n).to(dtype),  # near the current entropy
         ):
-            log_p = PF.softmax_entropy_projection(logits, beta, exact=True)
+            log_p = PF.softmax_entropy_projection(logits, beta, exact=True, method="mixture")
             assert torch.isfinite(log_p).all()
             assert (_entropy64(log_p) >= beta.double() - _boundary_tol(dtype, 4)).all()
             (g,) = torch.autograd.grad((log_p.exp() * log_p).sum(), logits, create_graph=True)
@@ -100,14 +102,14 @@ def test_softmax_gradcheck_and_gradgradcheck_float64():
     for beta in (0.1, 1.2, 1.6):  # mixed active / inactive rows, then all active
 
         def f(z, beta=beta):
-            return PF.softmax_entropy_projection(z, beta, exact=True)
+            return PF.softmax_entropy_projection(z, beta, exact=True, method="mixture")
 
         assert torch.autograd.gradcheck(f, (logits,))
         assert torch.autograd.gradgradcheck(f, (logits,))
     beta = torch.tensor([0.3, 1.0, 1.5, 1.59], dtype=torch.float64, requires_grad=True)
 
     def g(z, b):
-        return PF.softmax_entropy_projection(z, b, exact=True)
+        return PF.softmax_entropy_projection(z, b, exact=True, method="mixture")
 
     assert torch.autograd.gradcheck(g, (logits, beta))
     assert torch.autograd.gradgradcheck(g, (logits, beta))
@@ -121,7 +123,7 @@ def test_softmax_forward_mode_matches_reverse_mode():
     assert PF.softmax_entropy(z) < beta  # the bound is active
 
     def proj(z, b):
-        return PF.softmax_entropy_projection(z, b, exact=True)
+        return PF.softmax_entropy_projection(z, b, exact=True, method="mixture")
 
     def objective(z):
         return (proj(z, beta).exp() * w).sum()
@@ -140,12 +142,14 @@ def test_softmax_forward_mode_matches_reverse_mode():
 def test_softmax_module_vmap_and_optimisation():
     gen = torch.Generator().manual_seed(1)
     logits = torch.randn(6, 4, generator=gen) * 5
-    proj = SoftmaxEntropyProjection(0.8, exact=True)
-    assert "exact=True" in repr(proj) and "exact" not in repr(SoftmaxEntropyProjection(0.8))
+    proj = SoftmaxEntropyProjection(0.8, exact=True, method="mixture")
+    assert "exact=True" in repr(proj) and "exact" not in repr(
+        SoftmaxEntropyProjection(0.8, method="mixture")
+    )
     torch.testing.assert_close(torch.func.vmap(proj)(logits), proj(logits))
     f = torch.tensor([1.0, 0.5, -0.3, 2.0, 0.0])
     z = torch.zeros(5, requires_grad=True)
-    proj = SoftmaxEntropyProjection(min_entropy=1.0, exact=True)
+    proj = SoftmaxEntropyProjection(min_entropy=1.0, exact=True, method="mixture")
     opt = torch.optim.Adam([z], lr=0.2)
     for _ in range(200):
         loss = -(proj(z).exp() * f).sum()

@@ -75,7 +75,7 @@ def test_entropy_feasible_checks_the_bound_and_equality():
 @pytest.mark.parametrize("exact", [False, True])
 def test_softmax_feasible_on_extreme_logits(dtype, exact):
     logits = torch.tensor([[1e4, -1e4, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, -1.0]], dtype=dtype)
-    proj = SoftmaxEntropyProjection(0.9 * math.log(3), exact=exact)
+    proj = SoftmaxEntropyProjection(0.9 * math.log(3), exact=exact, method="mixture")
     assert proj.feasible(proj(logits)).all()
     assert proj.feasible(logits).tolist() == [False, True, False]
 

@@ -24,7 +24,7 @@ def test_bound_holds_and_feasible_logits_are_unchanged(n, seed, scale, frac, dty
     gen = torch.Generator().manual_seed(seed)
     logits = (torch.randn(32, n, generator=gen, dtype=torch.float64) * scale).to(dtype)
     beta = frac * math.log(n)
-    log_p = PF.softmax_entropy_projection(logits, beta)
+    log_p = PF.softmax_entropy_projection(logits, beta, method="mixture")
     assert log_p.dtype == dtype and torch.isfinite(log_p).all()
     # checked with torch.distributions, in float64
     entropy = Categorical(logits=log_p.double()).entropy()
@@ -44,13 +44,15 @@ def test_closed_form_alpha_matches_the_paper():
     h = -(r * r.log()).sum()
     alpha = (math.log(4) - beta) / (math.log(4) - h)
     expected = alpha * r + (1 - alpha) / 4
-    torch.testing.assert_close(PF.softmax_entropy_projection(logits, beta).exp(), expected)
+    torch.testing.assert_close(
+        PF.softmax_entropy_projection(logits, beta, method="mixture").exp(), expected
+    )
 
 
 def test_per_state_bounds_broadcast():
     logits = torch.tensor([[8.0, 0.0, 0.0], [8.0, 0.0, 0.0]])
     beta = torch.tensor([0.1, 1.0])
-    ent = PF.softmax_entropy(PF.softmax_entropy_projection(logits, beta))
+    ent = PF.softmax_entropy(PF.softmax_entropy_projection(logits, beta, method="mixture"))
     assert ent[0] >= 0.1 - 1e-6 and ent[1] >= 1.0 - 1e-6
 
 
@@ -59,12 +61,12 @@ def test_extreme_logits_finite_values_and_gradients():
         logits = torch.tensor([[1e4, -1e4, 0.0, 3.0], [-1e4, -1e4, -1e4, 1e4]], dtype=dtype)
         logits.requires_grad_(True)
         for beta in (-1.0, 0.0, 0.5, math.log(4)):
-            log_p = PF.softmax_entropy_projection(logits, beta)
+            log_p = PF.softmax_entropy_projection(logits, beta, method="mixture")
             (log_p * torch.arange(4, dtype=dtype)).sum().backward()
             assert torch.isfinite(log_p).all() and torch.isfinite(logits.grad).all()
             logits.grad = None
             # second derivatives (TRPO's Fisher-vector products) are finite too
-            lp = PF.softmax_entropy_projection(logits, beta)
+            lp = PF.softmax_entropy_projection(logits, beta, method="mixture")
             (g,) = torch.autograd.grad((lp.exp() * lp).sum(), logits, create_graph=True)
             (gg,) = torch.autograd.grad(g.square().sum(), logits)
             assert torch.isfinite(gg).all()
@@ -76,7 +78,7 @@ def test_gradcheck_and_gradgradcheck_float64():
     for beta in (0.1, 1.2, 1.6):  # mixed active / inactive rows, then all active
 
         def f(z, beta=beta):
-            return PF.softmax_entropy_projection(z, beta)
+            return PF.softmax_entropy_projection(z, beta, method="mixture")
 
         assert torch.autograd.gradcheck(f, (logits,))
         assert torch.autograd.gradgradcheck(f, (logits,))
@@ -85,7 +87,7 @@ def test_gradcheck_and_gradgradcheck_float64():
 def test_gradient_ascent_through_the_layer_stays_feasible():
     f = torch.tensor([1.0, 0.5, -0.3, 2.0, 0.0])
     logits = torch.zeros(5, requires_grad=True)
-    proj = SoftmaxEntropyProjection(min_entropy=1.0)
+    proj = SoftmaxEntropyProjection(min_entropy=1.0, method="mixture")
     opt = torch.optim.Adam([logits], lr=0.2)
     for _ in range(300):
         objective = (proj(logits).exp() * f).sum()
@@ -98,7 +100,7 @@ def test_gradient_ascent_through_the_layer_stays_feasible():
 def test_vmap_and_module_state():
     gen = torch.Generator().manual_seed(1)
     logits = torch.randn(6, 4, generator=gen) * 5
-    proj = SoftmaxEntropyProjection(0.8)
+    proj = SoftmaxEntropyProjection(0.8, method="mixture")
     torch.testing.assert_close(torch.func.vmap(proj)(logits), proj(logits))
     assert proj.min_entropy == pytest.approx(0.8)
     assert list(proj.state_dict()) == ["_min_entropy"]

@@ -75,9 +75,11 @@ def test_is_the_kl_projection_among_feasible_distributions(n, seed, frac):
     # every other feasible distribution is at least as far from r: the paper's mixture, its exact
     # variant, and random feasible ones (random logits projected onto the bound)
     others = [
-        PF.softmax_entropy_projection(logits, beta),
-        PF.softmax_entropy_projection(logits, beta, exact=True),
-        PF.softmax_entropy_projection(torch.randn_like(logits) * 3, beta, exact=True),
+        PF.softmax_entropy_projection(logits, beta, method="mixture"),
+        PF.softmax_entropy_projection(logits, beta, exact=True, method="mixture"),
+        PF.softmax_entropy_projection(
+            torch.randn_like(logits) * 3, beta, exact=True, method="mixture"
+        ),
     ]
     for other in others:
         assert (kl(best) <= kl(other) + 1e-10).all()
@@ -184,7 +186,7 @@ def test_bad_arguments_name_the_parameter():
     with pytest.raises(ValueError, match="sizes"):
         PF.softmax_entropy_projection(z, 0.5, method="tempered", sizes=(2, 3))
     with pytest.raises(ValueError, match="sizes with several factors"):
-        PF.softmax_entropy_projection(z, 0.5, sizes=(2, 2))
+        PF.softmax_entropy_projection(z, 0.5, method="mixture", sizes=(2, 2))
     with pytest.raises(ValueError, match="min_entropy must be <= log"):
         PF.softmax_entropy_projection(z, 2.0, method="tempered")
     with pytest.raises(ValueError, match="min_entropy must be <= log"):

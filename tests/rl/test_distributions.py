@@ -227,7 +227,7 @@ def test_rejections_name_the_reason():
             projected_distribution(dist, 0.5, softmax_method="mixture")
         with pytest.raises(ValueError, match="exact"):
             projected_distribution(dist, 0.5, exact=True)
-    with pytest.raises(ValueError, match="softmax_method must be one of"):
+    with pytest.raises(ValueError, match="softmax_method=.*method must be one of"):
         projected_distribution(CategoricalDistribution(3), 0.5, softmax_method="soft")
     twin = projected_distribution(CategoricalDistribution(3), 0.5, softmax_method="tempered")
     assert isinstance(twin, ProjectedDistribution) and projected_distribution(twin, 0.1) is twin

@@ -239,8 +239,10 @@ def test_predict_on_real_env():
 @pytest.mark.parametrize("beta", [0.2, 0.8, 1.3])
 def test_exact_option_lands_on_the_bound_where_active(beta):
     closed = make(DISCRETE, beta, softmax_method="mixture")
-    exact = make(DISCRETE, beta, exact=True)  # exact alone means the mixture on the bound
+    exact = make(DISCRETE, beta, softmax_method="mixture", exact=True)
     assert exact.softmax_method == "mixture"
+    with pytest.raises(ValueError, match="exact"):  # the default method is already exact
+        make(DISCRETE, beta, exact=True)
     for policy in (closed, exact):
         sharpen(policy)
     obs = obs_batch()
