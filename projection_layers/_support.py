@@ -9,6 +9,7 @@ categories of factor g, per row), and a masked logit gets a zero gradient.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 
@@ -82,30 +83,35 @@ def log_support(allowed: Tensor | None, sizes: tuple[int, ...], like: Tensor) ->
     return total
 
 
+@functools.lru_cache(maxsize=64)
+def _largest_entropy(sizes: tuple[int, ...]) -> float:
+    return sum(math.log(k) for k in sizes)
+
+
+def _raise_above(value: float, sizes: tuple[int, ...]) -> None:
+    n = math.prod(sizes)
+    kind = "categories" if len(sizes) == 1 else "outcomes"
+    raise ValueError(
+        f"min_entropy must be <= log(n) = {_largest_entropy(sizes):.6g} for n = {n} {kind} and "
+        f"finite (allowed range (-inf, log n]), got {value}"
+    )
+
+
 def check_bound(
     min_entropy: float | Tensor, sizes: tuple[int, ...], log_n: float | Tensor | None = None
 ) -> None:
     r"""Raise ``ValueError`` unless ``min_entropy`` is finite and at most the largest entropy:
     $\log N$ of all outcomes, and, with masked logits (``log_n`` per row), of the allowed ones.
     Tensor values are read only where `set_validate_args()` and the context allow."""
-    n = math.prod(sizes)
-    top = sum(math.log(k) for k in sizes)
-    what = f"log(n) = {top:.6g} for n = {n} " + ("categories" if len(sizes) == 1 else "outcomes")
+    top = _largest_entropy(sizes)
     if isinstance(min_entropy, Tensor):
         if not _can_inspect(min_entropy) or min_entropy.numel() == 0:
             return
         bad = ~(torch.isfinite(min_entropy) & (min_entropy <= top + 1e-12))
         if bool(bad.any()):
-            value = min_entropy[bad].flatten()[0].item()
-            raise ValueError(
-                f"min_entropy must be <= {what} and finite (allowed range (-inf, log n]), got "
-                f"{value}"
-            )
+            _raise_above(min_entropy[bad].flatten()[0].item(), sizes)
     elif not (math.isfinite(min_entropy) and min_entropy <= top + 1e-12):
-        raise ValueError(
-            f"min_entropy must be <= {what} and finite (allowed range (-inf, log n]), got "
-            f"{min_entropy}"
-        )
+        _raise_above(min_entropy, sizes)
     if isinstance(log_n, Tensor) and _can_inspect(log_n) and log_n.numel():
         beta = torch.as_tensor(min_entropy, dtype=log_n.dtype, device=log_n.device)
         over = (beta > log_n + 1e-12) | torch.isneginf(log_n)

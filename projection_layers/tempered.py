@@ -67,9 +67,10 @@ plus $\log N/(\log N - \beta)$ (at least 1): the rounding of F, not 8 ulp of 1. 
 the cancellation in $\mathrm{KL} = \log N - \mathcal H$ near the largest entropy; in entropy
 units it is 8 ulp of $\log N$."""
 
-TEMPERED_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 12, torch.float32: 10}
-"""Newton steps of the temperature root at most, by dtype (other dtypes: the float32 count); in
-eager mode the solve stops as soon as every row has converged (typically after 3-6 steps).
+TEMPERED_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 13, torch.float32: 11}
+"""Newton steps of the temperature root at most, by dtype (other dtypes: the float32 count),
+the first from the second-order guess; in eager mode the solve stops as soon as every row has
+converged (typically after 3-6 steps).
 Chosen from a sweep over n = 2..1000 categories, logits of scale 0.1..1e4 and bounds from 0.01 to
 1 - 1e-9 of log n: with these counts every float64 entropy is within 3e-14 of the bound, float32
 within 4e-6 (its rounding); a row that does not converge keeps the feasible end of its bracket."""
@@ -169,16 +170,16 @@ def _temperature_root(
             kl = (log_n - h).clamp_min(tiny)  # KL(p_s || uniform on the allowed outcomes)
             h = h.clamp_min(tiny)
             # d log KL / d log s = s (s Var) / KL and d log H / d log s = -s (s Var) / H
-            return kl.log() - h.log() - log_ratio, s.square() * var * (1.0 / kl + 1.0 / h)
+            slope = s.square() * var * (kl.reciprocal() + h.reciprocal())
+            return kl.log() - h.log() - log_ratio, slope
 
         lin, quad, var_u = _ranges(parts, masks, z.shape[:-1])
         s_lo = torch.maximum(gap / lin.clamp_min(tiny), (8.0 * gap / quad.clamp_min(tiny)).sqrt())
         lo = s_lo.clamp(tiny, 1.0).log().clamp_min(log_floor(dtype))
         # the second-order guess KL ~ s^2 Var_u(z) / 2, where it is feasible
         guess = 0.5 * ((2.0 * gap).clamp_min(tiny).log() - var_u.clamp_min(tiny).log())
-        guess = guess.clamp(max=0.0)
-        # a feasible guess tightens the bracket's left end; the first step starts from it
-        lo = torch.where((fn(guess)[0] <= 0) & (guess > lo), guess, lo)
+        # the first step starts from it (its value then tightens the bracket on one side)
+        guess = torch.maximum(guess.clamp(max=0.0), lo)
         # F's terms are logs of the size of log(KL) and log(H) at the root: their rounding, not
         # 8 ulp of 1, is what F can resolve (a bound of 1e-48 has log H = -110, F is noisy at 1e-14)
         terms = log_target.abs() + beta.clamp_min(tiny).log().abs() + log_n * (-log_target).exp()
@@ -187,7 +188,7 @@ def _temperature_root(
         # solved along (and discarded), and must not hold back the early stop of the others
         tol = torch.where(live, tol, torch.full_like(tol, math.inf))
         v, lo, converged = bracketed_newton(
-            fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol
+            fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol, start=guess
         )
         # the last iterate where it converged (to the rounding of F, on either side), else the
         # bracket's feasible end: the bound holds even where the steps did not converge
@@ -210,8 +211,9 @@ def _temperature_root(
 
 
 class _Temperature(torch.autograd.Function):
-    r"""$(z, \beta) \mapsto s$, the inverse temperature of the projection (1 where inactive), for
-    logits ``z`` that are 0 where ``allowed`` is False (masked).
+    r"""$(z, \beta) \mapsto (s, \text{active})$, the inverse temperature of the projection (1
+    where inactive) and where the bound is active, for logits ``z`` that are 0 where ``allowed``
+    is False (masked).
 
     Backward: $\bar z_i = -\bar s\, s\, p_i (z_i - m_{g(i)})/V$, $\bar\beta = -\bar s/(sV)$ where
     active, from differentiable ops on the saved $z$ and $s$ (double backward is exact); 0 on
@@ -221,27 +223,29 @@ class _Temperature(torch.autograd.Function):
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(z: Tensor, beta: Tensor, sizes: tuple[int, ...], allowed: Tensor | None) -> Tensor:
+    def forward(
+        z: Tensor, beta: Tensor, sizes: tuple[int, ...], allowed: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
         parts, masks = groups(z, sizes), _masks(allowed, sizes)
         ones = torch.ones(z.shape[:-1], dtype=z.dtype, device=z.device)
         entropy, _, _ = _moments(ones, parts, masks)
         active = entropy < beta
         v = _temperature_root(z, beta, sizes, active, allowed)
-        return torch.where(active, v.exp(), torch.ones_like(v))
+        return torch.where(active, v.exp(), torch.ones_like(v)), active
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:
         z, beta, sizes, allowed = inputs
+        s, active = output
         ctx.sizes = sizes
-        ctx.save_for_backward(z, beta, output, allowed)
+        ctx.mark_non_differentiable(active)
+        ctx.save_for_backward(z, beta, s, allowed, active)
 
     @staticmethod
-    def backward(ctx, g_s: Tensor):
-        z, beta, s, allowed = ctx.saved_tensors
+    def backward(ctx, g_s: Tensor, _g_active: None):
+        z, beta, s, allowed, active = ctx.saved_tensors
         sizes = ctx.sizes
         parts, masks = groups(z, sizes), _masks(allowed, sizes)
-        entropy_1, _, _ = _moments(torch.ones_like(s), parts, masks)
-        active = entropy_1 < beta
         _, var, logs = _moments(s, parts, masks)
         # where s V vanishes (a bound at log N: the uniform distribution for any logits) the
         # derivatives are 0; safe operands keep the unselected branch finite
@@ -278,7 +282,7 @@ def tempered_projection(
     batch = torch.broadcast_shapes(z.shape[:-1], beta.shape)
     if allowed is not None:
         allowed = allowed.expand(*batch, z.shape[-1])
-    s = _Temperature.apply(z.expand(*batch, z.shape[-1]), beta.expand(batch), sizes, allowed)
+    s, _ = _Temperature.apply(z.expand(*batch, z.shape[-1]), beta.expand(batch), sizes, allowed)
     scaled = where_allowed(s.unsqueeze(-1) * z, allowed, -math.inf)
     log_p = [torch.log_softmax(t, dim=-1) for t in groups(scaled, sizes)]
     return _side_by_side(log_p, sizes), s
