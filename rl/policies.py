@@ -343,10 +343,12 @@ class ProjectedActorCriticPolicy(ProjectedPolicyMixin, ActorCriticPolicy):
       $\sigma_i = \exp(\max(\lambda_i, \lambda_i - h(\lambda, \beta)/d))$ (Prop. 2, Eq. 5),
       computed once per call; with ``use_sde=True`` the same per state on gSDE's std.
     * ``Discrete``: the logits go through
-      [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection] (Sec. 6) with one
-      bound check per call: where $\mathcal H(\mathrm{softmax}(f(s))) < \beta$ the distribution
-      is mixed with the uniform one, $\alpha r + (1-\alpha)/n$,
-      $\alpha = (\log n - \beta)/(\log n - \mathcal H(r))$ (or tempered).
+      [`SoftmaxEntropyProjection`][projection_layers.SoftmaxEntropyProjection] with one bound
+      check per call: where $\mathcal H(\mathrm{softmax}(f(s))) < \beta$ the soft-max is
+      tempered onto the bound, $\operatorname{softmax}(s z)$ (the default), or mixed with the
+      uniform distribution, $\alpha r + (1-\alpha)/n$,
+      $\alpha = (\log n - \beta)/(\log n - \mathcal H(r))$ (``softmax_method="mixture"``,
+      Sec. 6).
     * ``MultiDiscrete``, ``MultiBinary``: the factors are tempered with one shared temperature.
     """
 
