@@ -289,3 +289,21 @@ def test_nan_logits_give_nan_rows_and_leave_the_others_alone(name):
     out = layer(x)
     assert torch.isnan(out[1]).any()
     torch.testing.assert_close(out[[0, 2]], clean[[0, 2]])
+
+
+@pytest.mark.parametrize("name", ["mixture", "mixture exact", "tempered"])
+def test_sb3_contrib_action_masks_survive_the_projection(name):
+    """MaskablePPO's masks (sb3-contrib) as -inf logits before the projection: its masking of
+    the projected distribution then changes nothing, and the bound holds over the allowed
+    actions."""
+    distributions = pytest.importorskip("sb3_contrib.common.maskable.distributions")
+    gen = torch.Generator().manual_seed(6)
+    masks = _mask(gen, 16, (6,), 0.5)
+    logits = torch.randn(16, 6, generator=gen) * 4
+    beta = 0.5 * _log_allowed(masks, (6,)).float()
+    log_p = _project(name, torch.where(masks, logits, -INF), beta)
+    dist = distributions.MaskableCategorical(logits=log_p)
+    dist.apply_masking(masks)
+    assert (dist.probs[~masks] == 0).all()
+    torch.testing.assert_close(dist.probs, log_p.exp())
+    assert (dist.entropy() >= beta - _tol(torch.float32, 1.0)).all()
