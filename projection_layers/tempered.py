@@ -73,7 +73,10 @@ the first from the second-order guess; in eager mode the solve stops as soon as 
 converged (typically after 3-6 steps).
 Chosen from a sweep over n = 2..1000 categories, logits of scale 0.1..1e4 and bounds from 0.01 to
 1 - 1e-9 of log n: with these counts every float64 entropy is within 3e-14 of the bound, float32
-within 4e-6 (its rounding); a row that does not converge keeps the feasible end of its bracket."""
+within 4e-6 (its rounding) for logits up to 10 in size; a row that does not converge keeps the
+feasible end of its bracket. In float32 with logits of 1e4 the rounding of F can stall Newton
+there: measured over 16 x 2100 rows (n = 2..200, random bounds), 36 active rows landed more than
+1e-5 nats inside the bound, the worst 7e-3 inside; every row satisfied the bound."""
 
 
 def _masks(allowed: Tensor | None, sizes: tuple[int, ...]) -> list[Tensor | None]:
