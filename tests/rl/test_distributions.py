@@ -251,7 +251,8 @@ def test_max_entropy():
 )
 def test_twin_is_built_by_the_constructor_and_holds_every_state_of_the_base(kind):
     base, twin, _ = _make(kind, 0.5)
-    assert type(twin).__mro__[2] is type(base) and twin is not base
+    assert isinstance(twin, type(base)) and isinstance(twin, ProjectedDistribution)
+    assert twin is not base
     state = {k: v for k, v in vars(twin).items() if k != "projection"}
     assert state.keys() == vars(base).keys()
     for key, value in vars(base).items():
