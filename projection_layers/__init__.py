@@ -15,6 +15,7 @@ from .modules import (
     GaussianKLProjection,
     SoftmaxEntropyProjection,
 )
+from .softmax_kl import SoftmaxEntropyKLProjection
 
 __version__ = "0.1.0"
 
@@ -23,6 +24,7 @@ __all__ = [
     "GaussianEntropyKLProjection",
     "GaussianEntropyProjection",
     "GaussianKLProjection",
+    "SoftmaxEntropyKLProjection",
     "SoftmaxEntropyProjection",
     "functional",
     "set_validate_args",

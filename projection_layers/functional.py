@@ -35,6 +35,7 @@ from .softmax import (
     softmax_min_entropy,
     softmax_projected_logits,
 )
+from .softmax_kl import softmax_entropy_kl_feasible, softmax_entropy_kl_projection
 from .tempered import (
     bernoulli_entropy,
     bernoulli_projected_logits,
@@ -71,6 +72,8 @@ __all__ = [
     "kl_projection",
     "softmax_entropy",
     "softmax_entropy_feasible",
+    "softmax_entropy_kl_feasible",
+    "softmax_entropy_kl_projection",
     "softmax_entropy_projection",
     "softmax_min_entropy",
     "softmax_projected_logits",
