@@ -106,20 +106,21 @@ from ._validation import (
 )
 from .tempered import _check_sizes, _groups, _ranges, tempered_temperature
 
-SOFTMAX_KL_NEWTON_STEPS: dict[bool, dict[torch.dtype, int]] = {
-    True: {torch.float64: 12, torch.float32: 10},
-    False: {torch.float64: 6, torch.float32: 5},
-}
-"""Newton steps of each KL root at most, by ``exact`` and dtype (other dtypes: the float32 count).
-In eager mode a solve stops as soon as every row has converged; ``exact=False`` stops at a
-relative KL error of `INEXACT_RTOL` and keeps the bracket's feasible end."""
+SOFTMAX_KL_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 24, torch.float32: 24}
+"""Newton steps of each KL root at most, by dtype (other dtypes: the float32 count). In eager mode
+a solve stops as soon as every row has converged (typically after 3-6 steps; a peaked q or
+saturated logits take up to about 12). Chosen from a sweep over n = 2..100, logits of scale 0 to
+1e4, q from uniform to log-probabilities of -1e3 and eps from 1e-4 to 10."""
 
 INEXACT_RTOL = 1e-3
-r"""``exact=False``: the KL roots stop once $|\log(\mathrm{KL}/\epsilon)| \le$ 1e-3."""
+r"""``exact=False``: a KL root is accepted anywhere in $[\epsilon e^{-\delta}, \epsilon]$,
+$\delta$ = 1e-3 (fewer steps than on the boundary)."""
 
-_ACCEPT_ULPS = 8.0
-r"""A root is converged where $|\mathrm{KL} - \epsilon|$ is within 8 ulp of the size of the KL's
-terms, $\epsilon + 2\mathcal H(q) + 1$ (the KL is a difference of expectations of that size)."""
+_ACCEPT_ULPS = 32.0
+r"""The rounding of a computed KL: 32 ulp of the size of its terms,
+$2\mathcal H(p) + \mathrm{KL} + \mathbb E_p|a d + c\log q| + 1$ (the KL is a difference of
+expectations of $|\log p|$ and $|\log q|$, and $\log p$ comes from logits of that size). Within
+it of the target a root counts as converged, on either side."""
 
 
 class _Family(NamedTuple):
@@ -134,6 +135,7 @@ class _Family(NamedTuple):
     cov_dy: Tensor
     var_y: Tensor
     var_x: Tensor  # Var(d + log q) = Var(log r), computed directly (no cancellation)
+    size: Tensor  # E_p |a d + c log q|, the size of the logits (for the KL's rounding)
 
 
 def _total(t: Tensor, batch_dim: int) -> Tensor:
@@ -149,14 +151,15 @@ def _family(a: Tensor, c: Tensor, d_parts: list[Tensor], y_parts: list[Tensor]) 
     """The distribution with multipliers ``(a, c)`` ``[...]`` and its moments."""
     batch = a.dim()
     logs, part_h, part_kl = [], [], []
-    tot = {k: None for k in ("h", "kl", "dd", "dy", "yy", "xx")}
+    tot = {k: None for k in ("h", "kl", "dd", "dy", "yy", "xx", "size")}
 
     def add(key: str, value: Tensor) -> None:
         value = _total(value, batch)
         tot[key] = value if tot[key] is None else tot[key] + value
 
     for d, y in zip(d_parts, y_parts, strict=True):
-        log_p = torch.log_softmax(_expand(a, d) * d + _expand(c, y) * y, dim=-1)
+        logits = _expand(a, d) * d + _expand(c, y) * y
+        log_p = torch.log_softmax(logits, dim=-1)
         p = log_p.exp()
         h = -torch.linalg.vecdot(p, log_p)
         kl = torch.linalg.vecdot(p, log_p - y)
@@ -172,60 +175,84 @@ def _family(a: Tensor, c: Tensor, d_parts: list[Tensor], y_parts: list[Tensor]) 
         add("dy", torch.linalg.vecdot(p, dc * yc))
         add("yy", torch.linalg.vecdot(p, yc.square()))
         add("xx", torch.linalg.vecdot(p, xc.square()))
+        add("size", torch.linalg.vecdot(p, logits.abs()))
     return _Family(
-        logs, tot["h"], tot["kl"], part_h, part_kl, tot["dd"], tot["dy"], tot["yy"], tot["xx"]
+        logs,
+        *(tot[k] for k in ("h", "kl")),
+        part_h,
+        part_kl,
+        *(tot[k] for k in ("dd", "dy", "yy", "xx", "size")),
     )
 
 
-def _target(kl_scale: Tensor, eps: Tensor, exact: bool) -> tuple[Tensor, Tensor]:
-    """The root's target $\\log$ KL and its tolerance: $\\log\\epsilon$ to the rounding of
-    the KL (``exact``), else $\\log\\epsilon - \\delta/2$ to $\\delta/2$,
-    $\\delta$ = `INEXACT_RTOL`, so that an accepted root has KL in
-    $[\\epsilon e^{-\\delta}, \\epsilon]$."""
-    rounding = _ACCEPT_ULPS * torch.finfo(eps.dtype).eps * kl_scale / eps
+def _residual(fam: _Family, eps: Tensor, exact: bool, dlogkl_dv: Tensor) -> tuple[Tensor, Tensor]:
+    r"""$F = \log(\mathrm{KL}/\epsilon)$ and $dF/dv$ from the family at $v$, with $F = 0$ where
+    the KL is within its rounding of $\epsilon$ (``exact``) or within
+    $[\epsilon e^{-\delta}, \epsilon]$ (else): that is a root, on either side. Where the KL is
+    below its rounding, F uses the rounding (still < 0) and a zero slope (bisection)."""
+    tiny = torch.finfo(eps.dtype).tiny
+    noise = _ACCEPT_ULPS * torch.finfo(eps.dtype).eps
+    noise = noise * (2.0 * fam.entropy.abs() + fam.kl.abs() + fam.size + 1.0)
+    resolved = fam.kl > noise
+    kl = torch.maximum(fam.kl, noise).clamp_min(tiny)
+    # exact=False aims at the middle of its band, so that steps from either side stop early
+    val = kl.log() - eps.log() + (0.0 if exact else 0.5 * INEXACT_RTOL)
     if exact:
-        return eps.log(), rounding
-    return eps.log() - 0.5 * INEXACT_RTOL, rounding.clamp_min(0.5 * INEXACT_RTOL)
+        done = (fam.kl - eps).abs() <= noise
+    else:
+        done = ((fam.kl <= eps + noise) & (fam.kl >= eps * math.exp(-INEXACT_RTOL))) | (
+            (fam.kl - eps).abs() <= noise
+        )
+    val = torch.where(done, torch.zeros_like(val), val)
+    # where the KL is below its rounding its slope is noise: a zero slope makes the step leave
+    # the bracket, so that it bisects (a Newton step from a nearly flat KL, e.g. of saturated
+    # logits near t = 1, can land far inside that region)
+    return val, torch.where(resolved, dlogkl_dv / kl, torch.zeros_like(kl))
 
 
-def _finish(fn, v: Tensor, lo: Tensor, converged: Tensor, tol: Tensor) -> Tensor:
-    """The last iterate where it converged to ``tol``, else the bracket's feasible end."""
+def _solve(fn, lo: Tensor, start: Tensor, live: Tensor) -> Tensor:
+    """Safeguarded Newton steps on ``fn`` in ``[lo, 0]`` from ``start``: the last iterate where
+    it is a root (F = 0, see `_residual()`), else the bracket's feasible end. Rows that are not
+    ``live`` (solved along below `COMPACT_MIN_ROWS` rows, and discarded) have no root and must
+    not hold back the early stop of the others."""
+    steps = SOFTMAX_KL_NEWTON_STEPS.get(lo.dtype, SOFTMAX_KL_NEWTON_STEPS[torch.float32])
+    tol = torch.where(live, torch.zeros_like(lo), torch.full_like(lo, math.inf))
+    v, lo, converged = bracketed_newton(
+        fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol, start=start
+    )
     if is_plain_eager(v) and bool(converged.all()):
         return v
     val, _ = fn(v)
-    return torch.where(converged | (val.abs() <= tol), v, lo)
+    return torch.where(converged | (val == 0), v, lo)
 
 
 def _kl_root(
-    d: Tensor, y: Tensor, eps: Tensor, kl_scale: Tensor, sizes: tuple[int, ...], exact: bool
+    d: Tensor, y: Tensor, eps: Tensor, live: Tensor, sizes: tuple[int, ...], exact: bool
 ) -> Tensor:
     """Case 3: $v = \\log t$ with $\\mathrm{KL}(p_t\\|q) = \\epsilon$, $p_t \\propto r^t
-    q^{1-t}$, never on the infeasible side beyond the tolerance. No autograd."""
+    q^{1-t}$, never on the infeasible side beyond the rounding. No autograd."""
     dtype = d.dtype
     tiny = torch.finfo(dtype).tiny
     d_parts, y_parts = _groups(d, sizes), _groups(y, sizes)
-    log_eps, tol = _target(kl_scale, eps, exact)
     one = torch.ones_like(eps)
 
     def fn(v: Tensor) -> tuple[Tensor, Tensor]:
         t = v.exp()
         fam = _family(t, one, d_parts, y_parts)
-        kl = fam.kl.clamp_min(tiny)
-        # d KL / d log t = t^2 Var_p(d)
-        return kl.log() - log_eps, t.square() * fam.var_d / kl
+        return _residual(fam, eps, exact, t.square() * fam.var_d)  # dKL/dlog t = t^2 Var_p(d)
 
     lin, quad = _ranges(d_parts, d.shape[:-1])
     t_lo = torch.maximum(eps / lin.clamp_min(tiny), (8.0 * eps / quad.clamp_min(tiny)).sqrt())
     lo = t_lo.clamp(tiny, 1.0).log().clamp_min(log_floor(dtype))
     # the second-order guess KL ~ t^2 Var_q(d) / 2 starts the steps where it is feasible
     var_q = _family(torch.zeros_like(eps), one, d_parts, y_parts).var_d
-    guess = (0.5 * (math.log(2.0) + log_eps - var_q.clamp_min(tiny).log())).clamp(max=0.0)
-    lo = torch.where((fn(guess)[0] <= 0) & (guess > lo), guess, lo)
-    steps = SOFTMAX_KL_NEWTON_STEPS[exact].get(dtype, SOFTMAX_KL_NEWTON_STEPS[exact][torch.float32])
-    v, lo, converged = bracketed_newton(
-        fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol
-    )
-    return _finish(fn, v, lo, converged, tol)
+    guess = (0.5 * ((2.0 * eps).log() - var_q.clamp_min(tiny).log())).clamp(max=0.0)
+    # where it is not (a peaked q: the KL grows like exp(-Delta (1 - t)), not like t^2), the
+    # first step is Newton's from t = 1, where F > 0
+    feasible_guess = (fn(guess)[0] <= 0) & (guess > lo)
+    lo = torch.where(feasible_guess, guess, lo)
+    start = torch.where(feasible_guess, guess, torch.zeros_like(guess))
+    return _solve(fn, lo, start, live)
 
 
 def _geometric(t: Tensor, d: Tensor, y: Tensor) -> Tensor:
@@ -238,24 +265,21 @@ def _both_root(
     y: Tensor,
     eps: Tensor,
     beta: Tensor,
-    kl_scale: Tensor,
     start: Tensor,
+    live: Tensor,
     sizes: tuple[int, ...],
     exact: bool,
 ) -> Tensor:
     """Case 4: $v = \\log t$ with $\\mathrm{KL}(p(t)\\|q) = \\epsilon$, $p(t)$ the tempered
     projection of $m_t$ onto $\\mathcal H \\ge \\beta$. No autograd."""
-    dtype = d.dtype
-    tiny = torch.finfo(dtype).tiny
+    tiny = torch.finfo(d.dtype).tiny
     d_parts, y_parts = _groups(d, sizes), _groups(y, sizes)
-    log_eps, tol = _target(kl_scale, eps, exact)
 
     def fn(v: Tensor) -> tuple[Tensor, Tensor]:
         t = v.exp()
         s = tempered_temperature(_geometric(t, d, y), beta, sizes)
         a = s * t
         fam = _family(a, s, d_parts, y_parts)
-        kl = fam.kl.clamp_min(tiny)
         # theta(t) = s(t) (t, 1) in (a, c); where the tempering is active, H(theta) = beta
         # gives s' = -s gH.(1, 0) / gH.(t, 1), with gH = -Sigma theta
         sig_t1 = fam.var_d * t + fam.cov_dy  # (Sigma (t, 1))_1
@@ -267,15 +291,9 @@ def _both_root(
         # theta' = (s' t + s, s'); dKL = gK . theta', gK = Sigma (theta - e_2)
         gk1 = fam.var_d * a + fam.cov_dy * (s - 1.0)
         gk2 = fam.cov_dy * a + fam.var_y * (s - 1.0)
-        slope = gk1 * (ds * t + s) + gk2 * ds
-        return kl.log() - log_eps, t * slope / kl
+        return _residual(fam, eps, exact, t * (gk1 * (ds * t + s) + gk2 * ds))
 
-    lo = torch.full_like(eps, log_floor(dtype))
-    steps = SOFTMAX_KL_NEWTON_STEPS[exact].get(dtype, SOFTMAX_KL_NEWTON_STEPS[exact][torch.float32])
-    v, lo, converged = bracketed_newton(
-        fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol, start=start
-    )
-    return _finish(fn, v, lo, converged, tol)
+    return _solve(fn, torch.full_like(d[..., 0], log_floor(d.dtype)), start, live)
 
 
 class _Multipliers(torch.autograd.Function):
@@ -297,10 +315,11 @@ class _Multipliers(torch.autograd.Function):
         d_parts, y_parts = _groups(d, sizes), _groups(y, sizes)
         ones = torch.ones_like(eps)
         at_r = _family(ones, ones, d_parts, y_parts)
-        at_q = _family(torch.zeros_like(eps), ones, d_parts, y_parts)
-        kl_scale = eps + 2.0 * at_q.entropy.abs() + 1.0
         need_kl = at_r.kl > eps
         need_h = at_r.entropy < beta
+        # derived from the data (under vmap eps and beta may be unbatched): it tells on_rows and
+        # the root finder whether they run eagerly
+        zero = torch.zeros_like(at_r.kl)
         # case 2: the tempered projection of r, valid where its KL to q is within the ball
         s = tempered_temperature(x, beta, sizes)
         kl_h = _family(s, s, d_parts, y_parts).kl
@@ -309,12 +328,12 @@ class _Multipliers(torch.autograd.Function):
         live_kl = need_kl & ~ok_h
         v_kl = on_rows(
             live_kl,
-            torch.zeros_like(eps),
-            lambda d, y, e, k: _kl_root(d, y, e, k, sizes, exact),
+            zero,
+            lambda d, y, e, live: _kl_root(d, y, e, live, sizes, exact),
             d,
             y,
             eps,
-            kl_scale,
+            live_kl,
         )
         t_kl = v_kl.exp()
         h_kl = _family(t_kl, ones, d_parts, y_parts).entropy
@@ -323,14 +342,14 @@ class _Multipliers(torch.autograd.Function):
         # case 4, from the case-3 root where it exists (else t = 1)
         v_both = on_rows(
             both,
-            torch.zeros_like(eps),
-            lambda d, y, e, b, k, v0: _both_root(d, y, e, b, k, v0, sizes, exact),
+            zero,
+            lambda d, y, e, b, v0, live: _both_root(d, y, e, b, v0, live, sizes, exact),
             d,
             y,
             eps,
             beta,
-            kl_scale,
             v_kl,
+            both,
         )
         t_both = v_both.exp()
         s_both = torch.where(
