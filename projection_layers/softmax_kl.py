@@ -296,6 +296,12 @@ def _both_root(
     return _solve(fn, torch.full_like(d[..., 0], log_floor(d.dtype)), start, live)
 
 
+def _may_hold(mask: Tensor) -> bool:
+    """Whether any row of ``mask`` may be True: read in plain eager mode (skipping a solve no
+    row needs), assumed under ``torch.func`` transforms and ``torch.compile``."""
+    return not is_plain_eager(mask) or bool(mask.any())
+
+
 class _Multipliers(torch.autograd.Function):
     r"""$(\log r, \log q, \epsilon, \beta) \mapsto (a, c, \text{case})$: the multipliers of the
     projection $\log p = a(\log r - \log q) + c\log q - \log Z$ per row, and which bounds are
@@ -313,48 +319,54 @@ class _Multipliers(torch.autograd.Function):
     ) -> tuple[Tensor, Tensor, Tensor]:
         d = x - y
         d_parts, y_parts = _groups(d, sizes), _groups(y, sizes)
-        ones = torch.ones_like(eps)
-        at_r = _family(ones, ones, d_parts, y_parts)
+        at_r = _family(torch.ones_like(eps), torch.ones_like(eps), d_parts, y_parts)
         need_kl = at_r.kl > eps
         need_h = at_r.entropy < beta
         # derived from the data (under vmap eps and beta may be unbatched): it tells on_rows and
         # the root finder whether they run eagerly
         zero = torch.zeros_like(at_r.kl)
+        ones = torch.ones_like(zero)
+        if not _may_hold(need_kl | need_h):
+            return ones, ones, zero
         # case 2: the tempered projection of r, valid where its KL to q is within the ball
-        s = tempered_temperature(x, beta, sizes)
-        kl_h = _family(s, s, d_parts, y_parts).kl
-        ok_h = need_h & (kl_h <= eps)
+        s, ok_h = ones, need_h
+        if _may_hold(need_h):
+            s = tempered_temperature(x, beta, sizes)
+            ok_h = need_h & (_family(s, s, d_parts, y_parts).kl <= eps)
         # case 3: the geometric interpolation, valid where its entropy is above the bound
         live_kl = need_kl & ~ok_h
-        v_kl = on_rows(
-            live_kl,
-            zero,
-            lambda d, y, e, live: _kl_root(d, y, e, live, sizes, exact),
-            d,
-            y,
-            eps,
-            live_kl,
-        )
+        v_kl, ok_kl = zero, live_kl
+        if _may_hold(live_kl):
+            v_kl = on_rows(
+                live_kl,
+                zero,
+                lambda d, y, e, live: _kl_root(d, y, e, live, sizes, exact),
+                d,
+                y,
+                eps,
+                live_kl,
+            )
+            ok_kl = live_kl & (_family(v_kl.exp(), ones, d_parts, y_parts).entropy >= beta)
         t_kl = v_kl.exp()
-        h_kl = _family(t_kl, ones, d_parts, y_parts).entropy
-        ok_kl = live_kl & (h_kl >= beta)
         both = (need_kl | need_h) & ~ok_h & ~ok_kl
         # case 4, from the case-3 root where it exists (else t = 1)
-        v_both = on_rows(
-            both,
-            zero,
-            lambda d, y, e, b, v0, live: _both_root(d, y, e, b, v0, live, sizes, exact),
-            d,
-            y,
-            eps,
-            beta,
-            v_kl,
-            both,
-        )
-        t_both = v_both.exp()
-        s_both = torch.where(
-            both, tempered_temperature(_geometric(t_both, d, y), beta, sizes), ones
-        )
+        t_both, s_both = ones, ones
+        if _may_hold(both):
+            v_both = on_rows(
+                both,
+                zero,
+                lambda d, y, e, b, v0, live: _both_root(d, y, e, b, v0, live, sizes, exact),
+                d,
+                y,
+                eps,
+                beta,
+                v_kl,
+                both,
+            )
+            t_both = v_both.exp()
+            s_both = torch.where(
+                both, tempered_temperature(_geometric(t_both, d, y), beta, sizes), ones
+            )
         a = torch.where(ok_h, s, torch.where(ok_kl, t_kl, torch.where(both, s_both * t_both, ones)))
         c = torch.where(ok_h, s, torch.where(both, s_both, ones))
         kl_bit = (ok_kl | both).to(x.dtype)
@@ -515,9 +527,24 @@ def softmax_entropy_kl_projection(
         _check_q_entropy(y, b, sizes)
     if x.numel() == 0:
         return x + 0.0 * y
-    a, c, case = _Multipliers.apply(x, y, e, b, sizes, bool(exact))
-    out = _log_softmax_parts(a.unsqueeze(-1) * (x - y) + c.unsqueeze(-1) * y, sizes)
-    return torch.where((case == 0).unsqueeze(-1), x, out)
+    # the solve runs in float64: a float32 KL of eps = 1e-2 is noise where q's log-probabilities
+    # reach -1e3 (terms of that size), and the bounds must hold on the float32 result too
+    x64, y64 = (
+        _as_solve_dtype(x, logits, sizes, batch),
+        _as_solve_dtype(y, q_log_probs, sizes, batch),
+    )
+    # a float32 bound of log N is rounded up: it is log N
+    b64 = b.double().clamp(max=sum(math.log(k) for k in sizes))
+    a, c, case = _Multipliers.apply(x64, y64, e.double(), b64, sizes, bool(exact))
+    out = _log_softmax_parts(a.unsqueeze(-1) * (x64 - y64) + c.unsqueeze(-1) * y64, sizes)
+    return torch.where((case == 0).unsqueeze(-1), x, out.to(x.dtype))
+
+
+def _as_solve_dtype(t: Tensor, raw: Tensor, sizes: tuple[int, ...], batch) -> Tensor:
+    """``t`` (log-probabilities of ``raw``) in float64, normalised again in float64."""
+    if t.dtype == torch.float64:
+        return t
+    return _log_softmax_parts(raw.double(), sizes).expand(*batch, t.shape[-1])
 
 
 def softmax_entropy_kl_feasible(

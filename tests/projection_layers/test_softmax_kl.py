@@ -60,9 +60,9 @@ def _inputs(seed, batch, n, scale, q_scale, dtype):
 
 
 def _boundary_tol(dtype, kl_or_h):
-    # float64: measured <= 1e-15. float32 cannot resolve a KL better than the rounding of its
-    # terms (log-probabilities of q of -60 make them ~100 times the KL at eps = 1e-4): there the
-    # boundary holds to the slack of the feasible checks, sqrt(eps) relative
+    # float64: measured <= 1e-15. float32 (solved in float64): the KL of the float32 result
+    # carries the rounding of its log-probabilities (up to 1e4 in size at saturated logits),
+    # so the boundary holds to the slack of the feasible checks, sqrt(eps) relative
     scale = max(1.0, abs(kl_or_h))
     return 1e-12 * scale if dtype == torch.float64 else math.sqrt(torch.finfo(dtype).eps) * scale
 
