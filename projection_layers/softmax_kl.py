@@ -59,9 +59,14 @@ both ends ($\mathrm{KL}(p_t\|q) \approx t^2\operatorname{Var}_q(d)/2$ near 0). C
 starts feasible at $t_{\min} = \max(\epsilon/\Delta_1, \sqrt{8\epsilon/\Delta_2})$,
 $\Delta_1 = \sum_g\Delta_g$, $\Delta_2 = \sum_g\Delta_g^2$, $\Delta_g$ the range of $d$ in
 factor g, since $\mathrm{KL}(p_t\|q) = tA'(t) - A(t) \le \min(t\Delta, t^2\Delta^2/8)$.
-With ``exact=True`` the result is the last Newton iterate where it has converged to the
-rounding of F (on the active bounds), else the bracket's feasible end; with ``exact=False``
-fewer steps and the bracket's feasible end (inside the KL ball, close to its boundary).
+Where the guess $t^2\operatorname{Var}_q(d)/2 = \epsilon$ is infeasible (a peaked q, where the KL
+grows like $e^{-\Delta(1-t)}$), the first step is Newton's from $t = 1$. A KL within its own
+rounding of the target counts as a root (F = 0, on either side; `_ACCEPT_ULPS`); where the KL is
+below its rounding its slope is noise and the step bisects. ``exact=True`` keeps the last iterate
+where it is a root, else the bracket's feasible end; ``exact=False`` accepts any KL in
+$[\epsilon e^{-\delta}, \epsilon]$, $\delta$ = `INEXACT_RTOL`, in fewer steps. **The solve
+runs in float64** for any input dtype: a float32 KL of $10^{-2}$ is noise where q has
+log-probabilities of $-10^3$, and the bounds must hold on a float32 result as well.
 
 **Derivatives** (implicit function theorem). With $T = (d, \log q)$, $\theta = (a, c)$ and
 $\Sigma = \operatorname{Cov}_p(T)$ (summed over factors), $\nabla_\theta\mathcal H = -\Sigma\theta$
@@ -131,10 +136,10 @@ class _Family(NamedTuple):
     kl: Tensor  # [...], KL(p || q)
     part_entropy: list[Tensor]  # per part, reduced over categories only
     part_kl: list[Tensor]
-    var_d: Tensor
-    cov_dy: Tensor
-    var_y: Tensor
-    var_x: Tensor  # Var(d + log q) = Var(log r), computed directly (no cancellation)
+    var_d: Tensor | None
+    cov_dy: Tensor | None
+    var_y: Tensor | None
+    var_x: Tensor | None  # Var(d + log q) = Var(log r), computed directly (no cancellation)
     size: Tensor  # E_p |a d + c log q|, the size of the logits (for the KL's rounding)
 
 
@@ -147,8 +152,12 @@ def _expand(s: Tensor, like: Tensor) -> Tensor:
     return s.reshape(s.shape + (1,) * (like.dim() - s.dim()))
 
 
-def _family(a: Tensor, c: Tensor, d_parts: list[Tensor], y_parts: list[Tensor]) -> _Family:
-    """The distribution with multipliers ``(a, c)`` ``[...]`` and its moments."""
+def _family(
+    a: Tensor, c: Tensor, d_parts: list[Tensor], y_parts: list[Tensor], moments: int = 3
+) -> _Family:
+    """The distribution with multipliers ``(a, c)`` ``[...]`` and its moments: with
+    ``moments`` 0 none (None), 1 ``var_d``, 2 also ``cov_dy`` and ``var_y``, 3 also ``var_x``
+    (a root's step needs only some of them: fewer ops)."""
     batch = a.dim()
     logs, part_h, part_kl = [], [], []
     tot = {k: None for k in ("h", "kl", "dd", "dy", "yy", "xx", "size")}
@@ -163,19 +172,21 @@ def _family(a: Tensor, c: Tensor, d_parts: list[Tensor], y_parts: list[Tensor]) 
         p = log_p.exp()
         h = -torch.linalg.vecdot(p, log_p)
         kl = torch.linalg.vecdot(p, log_p - y)
-        dc = d - torch.linalg.vecdot(p, d).unsqueeze(-1)
-        yc = y - torch.linalg.vecdot(p, y).unsqueeze(-1)
-        xc = dc + yc
         logs.append(log_p)
         part_h.append(h)
         part_kl.append(kl)
         add("h", h)
         add("kl", kl)
-        add("dd", torch.linalg.vecdot(p, dc.square()))
-        add("dy", torch.linalg.vecdot(p, dc * yc))
-        add("yy", torch.linalg.vecdot(p, yc.square()))
-        add("xx", torch.linalg.vecdot(p, xc.square()))
         add("size", torch.linalg.vecdot(p, logits.abs()))
+        if moments >= 1:
+            dc = d - torch.linalg.vecdot(p, d).unsqueeze(-1)
+            add("dd", torch.linalg.vecdot(p, dc.square()))
+        if moments >= 2:
+            yc = y - torch.linalg.vecdot(p, y).unsqueeze(-1)
+            add("dy", torch.linalg.vecdot(p, dc * yc))
+            add("yy", torch.linalg.vecdot(p, yc.square()))
+        if moments >= 3:
+            add("xx", torch.linalg.vecdot(p, (dc + yc).square()))
     return _Family(
         logs,
         *(tot[k] for k in ("h", "kl")),
@@ -238,14 +249,14 @@ def _kl_root(
 
     def fn(v: Tensor) -> tuple[Tensor, Tensor]:
         t = v.exp()
-        fam = _family(t, one, d_parts, y_parts)
+        fam = _family(t, one, d_parts, y_parts, moments=1)
         return _residual(fam, eps, exact, t.square() * fam.var_d)  # dKL/dlog t = t^2 Var_p(d)
 
     lin, quad = _ranges(d_parts, d.shape[:-1])
     t_lo = torch.maximum(eps / lin.clamp_min(tiny), (8.0 * eps / quad.clamp_min(tiny)).sqrt())
     lo = t_lo.clamp(tiny, 1.0).log().clamp_min(log_floor(dtype))
     # the second-order guess KL ~ t^2 Var_q(d) / 2 starts the steps where it is feasible
-    var_q = _family(torch.zeros_like(eps), one, d_parts, y_parts).var_d
+    var_q = _family(torch.zeros_like(eps), one, d_parts, y_parts, moments=1).var_d
     guess = (0.5 * ((2.0 * eps).log() - var_q.clamp_min(tiny).log())).clamp(max=0.0)
     # where it is not (a peaked q: the KL grows like exp(-Delta (1 - t)), not like t^2), the
     # first step is Newton's from t = 1, where F > 0
@@ -279,7 +290,7 @@ def _both_root(
         t = v.exp()
         s = tempered_temperature(_geometric(t, d, y), beta, sizes)
         a = s * t
-        fam = _family(a, s, d_parts, y_parts)
+        fam = _family(a, s, d_parts, y_parts, moments=2)
         # theta(t) = s(t) (t, 1) in (a, c); where the tempering is active, H(theta) = beta
         # gives s' = -s gH.(1, 0) / gH.(t, 1), with gH = -Sigma theta
         sig_t1 = fam.var_d * t + fam.cov_dy  # (Sigma (t, 1))_1
@@ -319,7 +330,7 @@ class _Multipliers(torch.autograd.Function):
     ) -> tuple[Tensor, Tensor, Tensor]:
         d = x - y
         d_parts, y_parts = _groups(d, sizes), _groups(y, sizes)
-        at_r = _family(torch.ones_like(eps), torch.ones_like(eps), d_parts, y_parts)
+        at_r = _family(torch.ones_like(eps), torch.ones_like(eps), d_parts, y_parts, moments=0)
         need_kl = at_r.kl > eps
         need_h = at_r.entropy < beta
         # derived from the data (under vmap eps and beta may be unbatched): it tells on_rows and
@@ -332,7 +343,7 @@ class _Multipliers(torch.autograd.Function):
         s, ok_h = ones, need_h
         if _may_hold(need_h):
             s = tempered_temperature(x, beta, sizes)
-            ok_h = need_h & (_family(s, s, d_parts, y_parts).kl <= eps)
+            ok_h = need_h & (_family(s, s, d_parts, y_parts, moments=0).kl <= eps)
         # case 3: the geometric interpolation, valid where its entropy is above the bound
         live_kl = need_kl & ~ok_h
         v_kl, ok_kl = zero, live_kl
@@ -346,7 +357,8 @@ class _Multipliers(torch.autograd.Function):
                 eps,
                 live_kl,
             )
-            ok_kl = live_kl & (_family(v_kl.exp(), ones, d_parts, y_parts).entropy >= beta)
+            h_kl = _family(v_kl.exp(), ones, d_parts, y_parts, moments=0).entropy
+            ok_kl = live_kl & (h_kl >= beta)
         t_kl = v_kl.exp()
         both = (need_kl | need_h) & ~ok_h & ~ok_kl
         # case 4, from the case-3 root where it exists (else t = 1)
@@ -465,7 +477,7 @@ def _check_q_entropy(y: Tensor, beta: Tensor, sizes: tuple[int, ...]) -> None:
         return
     ones = torch.ones(y.shape[:-1], dtype=y.dtype, device=y.device)
     zeros = torch.zeros_like(ones)
-    h = _family(zeros, ones, _groups(torch.zeros_like(y), sizes), _groups(y, sizes)).entropy
+    h = _family(zeros, ones, _groups(torch.zeros_like(y), sizes), _groups(y, sizes), 0).entropy
     low = h < beta - rounding_slack(h, beta, None)
     if bool(low.any()):
         raise ValueError(
@@ -563,7 +575,7 @@ def softmax_entropy_kl_feasible(
     y = _log_softmax_parts(q_log_probs, sizes)
     x, y = torch.broadcast_tensors(x, y)
     ones = torch.ones(x.shape[:-1], dtype=x.dtype, device=x.device)
-    fam = _family(ones, ones, _groups(x - y, sizes), _groups(y, sizes))
+    fam = _family(ones, ones, _groups(x - y, sizes), _groups(y, sizes), moments=0)
     e = as_bound(eps, fam.kl)
     ok = fam.kl <= e + rounding_slack(fam.kl, e, atol)
     if min_entropy is not None:

@@ -41,7 +41,10 @@ def _measured(log_p, q_log_probs, sizes=None):
 
 
 def _case(logits, q_log_probs, eps, beta, sizes=None, exact=True):
-    """Which bounds are active per row (bit 1: KL, bit 2: entropy)."""
+    """Which bounds are active per row (bit 1: KL, bit 2: entropy), decided in float64 as the
+    layer's solve is."""
+    logits, q_log_probs = logits.double(), q_log_probs.double()
+    beta = beta.double() if isinstance(beta, torch.Tensor) else beta
     n = logits.shape[-1]
     sizes = tuple(sizes) if sizes else (n,)
     x = torch.cat([torch.log_softmax(t, -1) for t in torch.split(logits, list(sizes), -1)], -1)
