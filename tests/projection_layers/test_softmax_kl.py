@@ -278,17 +278,21 @@ def test_gradcheck_and_gradgradcheck_float64():
     assert torch.autograd.gradgradcheck(multi, (product,))
 
 
-def test_inexact_gradients_are_those_of_its_own_solution():
-    """exact=False: the derivatives are the implicit-function ones of the bounds it is on (the
-    KL bound shrunk by at most the documented slack), checked by finite differences."""
+def test_inexact_is_close_to_exact_and_differentiable():
+    """exact=False lands inside the KL ball by at most the documented relative slack, so its
+    result is close to the exact one; its gradients (those of the boundary solution, evaluated
+    at its own point) are finite and close to the exact variant's."""
     gen = torch.Generator().manual_seed(3)
     logits = (torch.randn(6, 4, generator=gen, dtype=torch.float64) * 2).requires_grad_()
     q = torch.log_softmax(torch.randn(6, 4, generator=gen, dtype=torch.float64), -1)
     out = PF.softmax_entropy_kl_projection(logits, q, 0.05, None)
-    (g,) = torch.autograd.grad(out[:, 0].sum(), logits)
-    assert torch.isfinite(g).all()
     exact = PF.softmax_entropy_kl_projection(logits, q, 0.05, None, exact=True)
+    assert (_case(logits.detach(), q, 0.05, None) == 1).all()
     torch.testing.assert_close(out, exact, atol=1e-3, rtol=0)
+    (g,) = torch.autograd.grad(out[:, 0].sum(), logits)
+    (g_exact,) = torch.autograd.grad(exact[:, 0].sum(), logits)
+    assert torch.isfinite(g).all()
+    torch.testing.assert_close(g, g_exact, atol=1e-2, rtol=0)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
