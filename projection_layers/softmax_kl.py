@@ -111,11 +111,12 @@ from ._validation import (
 )
 from .tempered import _check_sizes, _groups, _ranges, tempered_temperature
 
-SOFTMAX_KL_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 24, torch.float32: 24}
-"""Newton steps of each KL root at most, by dtype (other dtypes: the float32 count). In eager mode
-a solve stops as soon as every row has converged (typically after 3-6 steps; a peaked q or
-saturated logits take up to about 12). Chosen from a sweep over n = 2..100, logits of scale 0 to
-1e4, q from uniform to log-probabilities of -1e3 and eps from 1e-4 to 10."""
+SOFTMAX_KL_NEWTON_STEPS = 24
+"""Newton steps of each KL root at most (the solves run in float64). In eager mode a solve stops
+as soon as every row has converged: 4-11 steps for most inputs, up to 23 for a q with
+log-probabilities of -1e3 against saturated logits (a sweep over n = 2..100, logits of scale 0 to
+1e4, q from uniform to that, eps from 1e-4 to 1 and both bounds); a row that has not converged
+keeps the feasible end of its bracket."""
 
 INEXACT_RTOL = 1e-3
 r"""``exact=False``: a KL root is accepted anywhere in $[\epsilon e^{-\delta}, \epsilon]$,
@@ -226,7 +227,7 @@ def _solve(fn, lo: Tensor, start: Tensor, live: Tensor) -> Tensor:
     it is a root (F = 0, see `_residual()`), else the bracket's feasible end. Rows that are not
     ``live`` (solved along below `COMPACT_MIN_ROWS` rows, and discarded) have no root and must
     not hold back the early stop of the others."""
-    steps = SOFTMAX_KL_NEWTON_STEPS.get(lo.dtype, SOFTMAX_KL_NEWTON_STEPS[torch.float32])
+    steps = SOFTMAX_KL_NEWTON_STEPS
     tol = torch.where(live, torch.zeros_like(lo), torch.full_like(lo, math.inf))
     v, lo, converged = bracketed_newton(
         fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol, start=start
