@@ -109,7 +109,13 @@ from ._validation import (
     is_plain_eager,
     rounding_slack,
 )
-from .tempered import _check_sizes, _groups, _ranges, tempered_temperature
+from .tempered import tempered_temperature
+
+try:  # the factor helpers the soft-max projections share, where they have their own module
+    from ._support import check_sizes as _check_sizes
+    from ._support import groups as _groups
+except ImportError:  # pragma: no cover - where they live beside the tempered projection
+    from .tempered import _check_sizes, _groups
 
 SOFTMAX_KL_NEWTON_STEPS = 24
 """Newton steps of each KL root at most (the solves run in float64). In eager mode a solve stops
@@ -253,7 +259,10 @@ def _kl_root(
         fam = _family(t, one, d_parts, y_parts, moments=1)
         return _residual(fam, eps, exact, t.square() * fam.var_d)  # dKL/dlog t = t^2 Var_p(d)
 
-    lin, quad = _ranges(d_parts, d.shape[:-1])
+    lin = quad = torch.zeros_like(eps)
+    for part in d_parts:  # the range of d per factor
+        delta = part.amax(-1) - part.amin(-1)
+        lin, quad = lin + _total(delta, eps.dim()), quad + _total(delta.square(), eps.dim())
     t_lo = torch.maximum(eps / lin.clamp_min(tiny), (8.0 * eps / quad.clamp_min(tiny)).sqrt())
     lo = t_lo.clamp(tiny, 1.0).log().clamp_min(log_floor(dtype))
     # the second-order guess KL ~ t^2 Var_q(d) / 2 starts the steps where it is feasible
