@@ -88,7 +88,7 @@ second derivatives (TRPO's Fisher-vector products) are exact too.
 $(a, b)$ for all factors.
 
 **Masked logits** (``-inf``) are not supported: the layer raises ``ValueError`` on non-finite
-logits or ``q_log_probs`` (the tempered solve it reuses needs finite logits).
+logits or ``q_log_probs``.
 """
 
 from __future__ import annotations
