@@ -218,6 +218,34 @@ def test_products_of_categoricals_bound_the_totals(sizes):
         torch.testing.assert_close(other, fits[0])
 
 
+@pytest.mark.parametrize("exact", [False, True])
+def test_gradient_ascent_through_the_layer_stays_in_the_trust_region(exact):
+    """A PPO-like update: maximise the expected advantage of the projected policy by Adam on the
+    raw logits, starting at q; after every step both bounds hold, the objective rises, and the
+    KL bound ends up binding in every state (the trust region is what limits the step)."""
+    gen = torch.Generator().manual_seed(12)
+    q = torch.log_softmax(torch.randn(32, 5, generator=gen, dtype=torch.float64), -1)
+    advantage = torch.randn(32, 5, generator=gen, dtype=torch.float64)
+    beta = 0.8 * PF.softmax_entropy(q)
+    proj = SoftmaxEntropyKLProjection(0.05, exact=exact)
+    logits = q.clone().requires_grad_()
+    opt = torch.optim.Adam([logits], lr=0.1)
+    values = []
+    for _ in range(60):
+        out = proj(logits, q, min_entropy=beta)
+        value = (out.exp() * advantage).sum()
+        values.append(value.item())
+        opt.zero_grad()
+        (-value).backward()
+        opt.step()
+        with torch.no_grad():
+            after = proj(logits, q, min_entropy=beta)
+            assert proj.feasible(after, q, min_entropy=beta).all()
+    assert values[-1] > values[0] + 1.0
+    kl, _ = _measured(after, q)
+    assert (kl > 0.05 * 0.99).all()
+
+
 def test_bernoulli_factors_as_pairs():
     gen = torch.Generator().manual_seed(4)
     bits = torch.randn(50, 4, generator=gen, dtype=torch.float64) * 5
