@@ -101,6 +101,8 @@ import torch
 from torch import Tensor, nn
 
 from ._numerics import bracketed_newton, log_floor, on_rows
+from ._support import check_sizes as _check_sizes
+from ._support import groups as _groups
 from ._validation import (
     _can_inspect,
     as_bound,
@@ -110,12 +112,6 @@ from ._validation import (
     rounding_slack,
 )
 from .tempered import tempered_temperature
-
-try:  # the factor helpers the soft-max projections share, where they have their own module
-    from ._support import check_sizes as _check_sizes
-    from ._support import groups as _groups
-except ImportError:  # pragma: no cover - where they live beside the tempered projection
-    from .tempered import _check_sizes, _groups
 
 SOFTMAX_KL_NEWTON_STEPS = 24
 """Newton steps of each KL root at most (the solves run in float64). In eager mode a solve stops
