@@ -1,8 +1,9 @@
 """Reinforcement learning on top of `projection_layers`.
 
 Subpackages: [`search`][rl.search] (direct policy search: ProjectionPS, REPS, MORE) and
-[`envs`][rl.envs] (BitFlip and the toy objectives). ``rl.PPOInq`` and ``rl.TRPOInq`` are resolved
-lazily from [`algos`][rl.algos], so ``import rl.search`` never imports Stable-Baselines3.
+[`envs`][rl.envs] (BitFlip and the toy objectives). ``rl.PPOInq`` and ``rl.TRPOInq`` (from
+[`algos`][rl.algos]) and ``rl.PPOProj`` (from [`ppo_proj`][rl.ppo_proj]) are resolved lazily,
+so ``import rl.search`` never imports Stable-Baselines3.
 """
 
 from __future__ import annotations
@@ -10,9 +11,9 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["PPOInq", "TRPOInq"]
+__all__ = ["PPOInq", "PPOProj", "TRPOInq"]
 
-_LAZY = {"PPOInq": "rl.algos", "TRPOInq": "rl.algos"}
+_LAZY = {"PPOInq": "rl.algos", "PPOProj": "rl.ppo_proj", "TRPOInq": "rl.algos"}
 
 
 def __getattr__(name: str) -> Any:

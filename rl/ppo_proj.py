@@ -1,0 +1,467 @@
+r"""PPO with a trust region in every state: ``PPOProj``.
+
+The policy acts as [`PPOInq`][rl.algos.PPOInq]'s does: the network's output through the entropy
+layer, so $\mathcal H(\pi(\cdot|s)) \ge \beta_t$ holds exactly in every state (Eq. 7), with the
+same linear schedule of $\beta_t$. The update differs from PPO's in three places:
+
+1. **Projection.** In every minibatch the new per-state distribution $\pi_\theta(\cdot|s)$ is
+   projected onto $\mathrm{KL}(\tilde\pi(\cdot|s)\|q(\cdot|s)) \le \epsilon$ and
+   $\mathcal H(\tilde\pi(\cdot|s)) \ge \beta_t$, where q is the rollout policy (its per-state
+   parameters are computed once per iteration on the whole buffer, detached): the paper's
+   closed-form projection of Sec. 3 for Gaussians, its categorical counterpart for soft-max and
+   Bernoulli factors (see [`trust_region`][rl.trust_region]). The surrogate is PPO's on the
+   projected policy, $\hat{\mathbb E}[A\,\tilde\pi(a|s)/q(a|s)]$, unclipped by default.
+2. **Regression** (TRPL's loss): ``trust_region_coeff`` $\times\,\hat{\mathbb
+   E}_s[\mathrm{KL}(\pi_\theta(\cdot|s)\|\operatorname{sg}[\tilde\pi(\cdot|s)])]$ pulls the
+   network's own output, the policy that acts, toward the trust region.
+3. **Line search.** After the epochs, the policy parameters are moved back toward the rollout
+   policy's, $\theta_{old} + \alpha(\theta - \theta_{old})$ with $\alpha = 1, \frac12,
+   \frac14, \dots$ (0 after ``max_backtracks`` halvings), until
+   $\max_s \mathrm{KL}(\pi_\theta(\cdot|s)\|q(\cdot|s)) \le \epsilon$ over all the rollout's
+   states. The acting policy after the update is then within the trust region on every state
+   it was trained on, exactly (to float rounding: the test is in float64 on the float32
+   parameters). Value-function parameters are not moved back (see `PPOProj`).
+
+Metrics (SB3's logger, hence TensorBoard, as ``trust_region/<key>``; and `trust_region_history`):
+
+| key | meaning |
+|---|---|
+| ``kl_bound`` | $\epsilon$ of the update |
+| ``kl_max``, ``kl_mean`` | acting policy after the update vs the rollout policy (1) |
+| ``kl_next_max``, ``kl_next_p99``, ``kl_next_mean`` | acting policy vs the last one (2) |
+| ``kl_projected_max``, ``..._mean`` | the last network's projection vs the rollout policy (1) |
+| ``active_fraction`` | share of the minibatch states where the KL projection was active |
+| ``entropy``, ``entropy_min`` | acting policy's entropy after the update (1) |
+| ``min_entropy`` | the bound $\beta_t$ of the update |
+| ``entropy_projected_min`` | smallest entropy of the projected policy (1) |
+| ``line_search_step``, ``line_search_backtracks`` | the $\alpha$ kept, and the halvings |
+| ``regression_loss`` | mean of the regression term over the minibatches |
+
+All per-state KLs are $\mathrm{KL}(\pi_{new}(\cdot|s)\|\pi_{old}(\cdot|s))$ of the whole action
+distribution. (1) over the states of the rollout the update was trained on. (2) the policy that
+collected this rollout against the one that collected the last, on this rollout's states, which
+the last update did not see: what a user of the trust region observes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.utils import explained_variance
+from torch.nn import functional as F
+
+from rl.algos import PPOInq
+from rl.trust_region import (
+    Params,
+    detach_params,
+    family_of,
+    index_params,
+)
+
+__all__ = ["PPOProj", "TrustRegionUpdate"]
+
+
+@dataclass
+class TrustRegionUpdate:
+    """The distributions of the last update on every state of its rollout (detached tensors;
+    parameter tuples as [`trust_region`][rl.trust_region] defines them).
+
+    Attributes:
+        observations: the rollout's observations, in the order of the parameter rows.
+        rollout: the rollout policy q (the acting policy that collected the rollout).
+        projected: the last network's projection onto the trust region (the policy of the
+            surrogate, before the line search).
+        acting: the acting policy after the update (after the line search).
+        kl_bound: $\\epsilon$.
+        min_entropy: $\\beta_t$ of the update.
+        step: the line search's $\\alpha$.
+    """
+
+    observations: Any
+    rollout: Params
+    projected: Params
+    acting: Params
+    kl_bound: float
+    min_entropy: float
+    step: float
+
+
+def _take(data: Any, index: th.Tensor) -> Any:
+    """Rows ``index`` of a ``RolloutBufferSamples`` (or its dict-observation version)."""
+    fields = (
+        {k: v[index] for k, v in f.items()} if isinstance(f, dict) else f[index] for f in data
+    )
+    return type(data)(*fields)
+
+
+def _check_kl_bound(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(
+            f"kl_bound must be a finite float > 0 (allowed range (0, inf)), got {value!r}"
+        )
+    if not value > 0:
+        raise ValueError(f"kl_bound must be > 0 (allowed range (0, inf)), got {value}")
+    return float(value)
+
+
+class PPOProj(PPOInq):
+    r"""PPO whose update goes through a per-state trust-region projection (see the module).
+
+    A drop-in for SB3's ``PPO`` as [`PPOInq`][rl.algos.PPOInq] is (the same policy aliases, any
+    ``ActorCriticPolicy`` subclass, the entropy schedule, ``save``/``load``, TensorBoard), with
+    ``tb_log_name`` ``"PPOProj"``.
+
+    **What the line search moves.** The policy parameters are those on which the action
+    distribution depends, found once by autograd (a parameter is one if the distribution's
+    parameters have a gradient path to it): the actor network, ``log_std`` (gSDE's too), the
+    action head, and a features extractor shared with the critic. The others (``value_net``,
+    the critic's MLP, a separate critic extractor) keep their trained values. With a shared
+    extractor (e.g. ``CnnPolicy``'s default ``share_features_extractor=True``) the extractor is
+    moved back with the actor, since the trust region is on the distribution it feeds, and the
+    value function then changes with it; ``MlpPolicy`` shares no parameters.
+
+    Args:
+        policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or any
+            ``ActorCriticPolicy`` subclass (as for ``PPOInq``).
+        env: the environment (``Box``, ``Discrete``, ``MultiDiscrete`` or ``MultiBinary``
+            actions) or its id.
+        *args: positional arguments of ``PPO``.
+        kl_bound: $\epsilon$, the per-state bound on $\mathrm{KL}(\pi_{new}\|\pi_{old})$ (nats,
+            the whole action distribution); a float > 0 or a schedule of the remaining progress
+            (1 to 0), as SB3's ``learning_rate``.
+        trust_region_coeff: weight of the regression term (TRPL's ``trust_region_coeff``),
+            >= 0.
+        exact: land on $\mathrm{KL} = \epsilon$ wherever the projection is active (the closed
+            form of Sec. 3 can land inside).
+        max_backtracks: halvings of the line search before it returns to the rollout policy
+            ($\alpha = 0$), >= 0.
+        **kwargs: keyword arguments of ``PPO`` and ``PPOInq`` (``entropy_start``,
+            ``entropy_end``, ``entropy_end_iteration``). ``clip_range`` defaults to ``None``
+            (no clipping: the projection bounds the step); a float or schedule turns PPO's
+            clipping on, on the projected policy's ratio.
+
+    Raises:
+        ValueError: as ``PPOInq``, and for ``kl_bound``, ``trust_region_coeff`` or
+            ``max_backtracks`` out of range.
+    """
+
+    def __init__(
+        self,
+        policy: str | type[ActorCriticPolicy],
+        env: Any,
+        *args: Any,
+        kl_bound: float | Callable[[float], float] = 0.03,
+        trust_region_coeff: float = 10.0,
+        exact: bool = False,
+        max_backtracks: int = 10,
+        **kwargs: Any,
+    ) -> None:
+        if not callable(kl_bound):
+            kl_bound = _check_kl_bound(kl_bound)
+        if not (isinstance(trust_region_coeff, int | float) and trust_region_coeff >= 0):
+            raise ValueError(
+                f"trust_region_coeff must be a float >= 0 (allowed range [0, inf)), got "
+                f"{trust_region_coeff!r}"
+            )
+        if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int):
+            raise ValueError(f"max_backtracks must be an int >= 0, got {max_backtracks!r}")
+        if max_backtracks < 0:
+            raise ValueError(f"max_backtracks must be an int >= 0, got {max_backtracks}")
+        self.kl_bound = kl_bound
+        self.trust_region_coeff = float(trust_region_coeff)
+        self.exact = bool(exact)
+        self.max_backtracks = max_backtracks
+        self.trust_region_history: list[dict[str, float]] = []
+        self.last_update: TrustRegionUpdate | None = None
+        self._actor_names: list[str] | None = None
+        self._previous: tuple[list[th.Tensor], float] | None = None
+        if len(args) < 7:  # clip_range is PPO's 7th positional argument after env
+            kwargs.setdefault("clip_range", None)
+        super().__init__(policy, env, *args, **kwargs)
+
+    def _setup_model(self) -> None:
+        clip = self.clip_range
+        if clip is None:  # PPO turns clip_range into a schedule; None means no clipping here
+            self.clip_range = 0.0
+        try:
+            super()._setup_model()
+        finally:
+            if clip is None:
+                self.clip_range = None
+        self._family = family_of(self.policy.action_dist)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "last_update", "_previous", "_family"]
+
+    def learn(  # type: ignore[override]
+        self,
+        total_timesteps: int,
+        callback: Any = None,
+        log_interval: int = 1,
+        tb_log_name: str = "PPOProj",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> PPOProj:
+        """SB3's ``learn`` with the entropy schedule callback in front of ``callback``."""
+        if reset_num_timesteps:
+            self._previous = None
+        return super().learn(
+            total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def current_kl_bound(self) -> float:
+        r"""$\epsilon$ at the current progress (``kl_bound`` itself, or its schedule's value)."""
+        if callable(self.kl_bound):
+            return _check_kl_bound(float(self.kl_bound(self._current_progress_remaining)))
+        return float(self.kl_bound)
+
+    # --- the parameters the line search moves ------------------------------------------------
+
+    def _actor_parameters(self, obs: Any) -> list[th.nn.Parameter]:
+        """The parameters with a gradient path to the action distribution (cached by name)."""
+        named = dict(self.policy.named_parameters())
+        if self._actor_names is None:
+            sample = {k: v[:2] for k, v in obs.items()} if isinstance(obs, dict) else obs[:2]
+            trainable = [(n, p) for n, p in named.items() if p.requires_grad]
+            with th.enable_grad():
+                params = self._family.params(self.policy.get_distribution(sample))
+                total = sum(p.sum() for p in params)
+                grads = th.autograd.grad(total, [p for _, p in trainable], allow_unused=True)
+            self._actor_names = [
+                n for (n, _), g in zip(trainable, grads, strict=True) if g is not None
+            ]
+        return [named[n] for n in self._actor_names]
+
+    def _acting_params(self, obs: Any) -> Params:
+        with th.no_grad():
+            return detach_params(self._family.params(self.policy.get_distribution(obs)))
+
+    # --- one iteration ------------------------------------------------------------------------
+
+    def train(self) -> None:
+        """One policy iteration: projected minibatch updates, then the line search."""
+        policy, family = self.policy, self._family
+        eps, beta = self.current_kl_bound(), policy.min_entropy
+        policy.set_training_mode(False)
+        data = next(self.rollout_buffer.get())  # the whole rollout, flattened as SB3 does
+        obs = data.observations
+        rollout = self._acting_params(obs)
+        actor = self._actor_parameters(obs)
+        theta_old = [p.detach().clone() for p in actor]
+        stats = self._next_rollout_kl(obs, rollout, actor)
+        self._previous = (theta_old, beta)
+
+        losses = self._epochs(data, rollout, eps, beta)
+
+        policy.set_training_mode(False)
+        with th.no_grad():
+            projected = detach_params(
+                family.project(self._acting_params(obs), rollout, eps, beta, self.exact)
+            )
+        step, backtracks, acting = self._line_search(obs, rollout, actor, theta_old, eps)
+        self.last_update = TrustRegionUpdate(obs, rollout, projected, acting, eps, beta, step)
+        stats.update(self._update_stats(self.last_update, backtracks))
+        stats.update(losses["trust_region"])
+        self._log(losses, stats)
+
+    def _next_rollout_kl(
+        self, obs: Any, rollout: Params, actor: list[th.nn.Parameter]
+    ) -> dict[str, float]:
+        """KL(acting policy of this rollout || that of the last one) on this rollout's states."""
+        if self._previous is None:
+            return {}
+        theta_prev, beta_prev = self._previous
+        policy = self.policy
+        beta_now = policy.min_entropy
+        saved = [p.detach().clone() for p in actor]
+        try:
+            with th.no_grad():
+                for p, old in zip(actor, theta_prev, strict=True):
+                    p.copy_(old)
+            policy.min_entropy = beta_prev
+            previous = self._acting_params(obs)
+        finally:
+            with th.no_grad():
+                for p, now in zip(actor, saved, strict=True):
+                    p.copy_(now)
+            policy.min_entropy = beta_now
+        kl = self._family.kl(_wide(rollout), _wide(previous))
+        return {
+            "kl_next_max": float(kl.max()),
+            "kl_next_p99": float(th.quantile(kl, 0.99)),
+            "kl_next_mean": float(kl.mean()),
+        }
+
+    def _epochs(self, data: Any, rollout: Params, eps: float, beta: float) -> dict[str, Any]:
+        """PPO's epochs of minibatch updates, with the surrogate on the projected policy."""
+        policy, family = self.policy, self._family
+        policy.set_training_mode(True)
+        self._update_learning_rate(policy.optimizer)
+        clip_range = (
+            None if self.clip_range is None else self.clip_range(self._current_progress_remaining)
+        )
+        clip_range_vf = None
+        if self.clip_range_vf is not None:
+            clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
+        log: dict[str, list[float]] = {
+            k: [] for k in ("pg", "value", "entropy", "approx_kl", "clip", "reg", "active")
+        }
+        n = data.advantages.shape[0]
+        discrete = isinstance(self.action_space, spaces.Discrete)
+        loss = th.zeros(())
+        continue_training = True
+        for epoch in range(self.n_epochs):
+            approx_kls = []
+            # NumPy's global state, as SB3's rollout buffer (seeded by set_random_seed)
+            perm = th.as_tensor(np.random.permutation(n))  # noqa: NPY002
+            for start in range(0, n, self.batch_size):
+                idx = perm[start : start + self.batch_size]
+                mb = _take(data, idx)
+                q = index_params(rollout, idx)
+                actions = mb.actions.long().flatten() if discrete else mb.actions
+                values, _, _ = policy.evaluate_actions(mb.observations, actions)
+                raw = family.params(policy.action_dist)  # the distribution evaluate_actions built
+                with th.no_grad():
+                    active = family.kl(detach_params(raw), q) > eps
+                log["active"].append(float(active.float().mean()))
+                if bool(active.any()):
+                    proj = family.project(raw, q, eps, beta, self.exact)
+                    reg = family.kl(raw, detach_params(proj)).mean()
+                else:  # the projection is the identity and the regression term zero
+                    proj, reg = raw, None
+                log_prob = family.log_prob(proj, mb.actions)
+                advantages = mb.advantages
+                if self.normalize_advantage and len(advantages) > 1:
+                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                log_ratio = log_prob - mb.old_log_prob
+                ratio = th.exp(log_ratio)
+                if clip_range is None:
+                    policy_loss = -(advantages * ratio).mean()
+                    log["clip"].append(0.0)
+                else:
+                    clipped = th.clamp(ratio, 1 - clip_range, 1 + clip_range)
+                    policy_loss = -th.min(advantages * ratio, advantages * clipped).mean()
+                    log["clip"].append(float(((ratio - 1).abs() > clip_range).float().mean()))
+                values = values.flatten()
+                if clip_range_vf is not None:
+                    values = mb.old_values + th.clamp(
+                        values - mb.old_values, -clip_range_vf, clip_range_vf
+                    )
+                value_loss = F.mse_loss(mb.returns, values)
+                entropy_loss = -family.entropy(proj).mean()
+                loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                if reg is not None:
+                    loss = loss + self.trust_region_coeff * reg
+                log["pg"].append(policy_loss.item())
+                log["value"].append(value_loss.item())
+                log["entropy"].append(entropy_loss.item())
+                log["reg"].append(0.0 if reg is None else reg.item())
+                with th.no_grad():
+                    approx_kl = float(th.mean(th.exp(log_ratio) - 1 - log_ratio))
+                approx_kls.append(approx_kl)
+                if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
+                    continue_training = False
+                    if self.verbose >= 1:
+                        print(f"Early stopping at step {epoch}: approx_kl {approx_kl:.2f}")
+                    break
+                policy.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
+                policy.optimizer.step()
+            log["approx_kl"] = approx_kls
+            self._n_updates += 1
+            if not continue_training:
+                break
+        return {
+            "log": log,
+            "loss": float(loss.item()),
+            "clip_range": clip_range,
+            "clip_range_vf": clip_range_vf,
+            "trust_region": {
+                "active_fraction": float(np.mean(log["active"])),
+                "regression_loss": float(np.mean(log["reg"])),
+            },
+        }
+
+    def _line_search(
+        self,
+        obs: Any,
+        rollout: Params,
+        actor: list[th.nn.Parameter],
+        theta_old: list[th.Tensor],
+        eps: float,
+    ) -> tuple[float, int, Params]:
+        r"""Halve $\alpha$ in $\theta_{old} + \alpha(\theta - \theta_{old})$ until the largest
+        per-state KL to the rollout policy is $\le \epsilon$; returns $(\alpha,$ halvings,
+        acting parameters$)$."""
+        theta_new = [p.detach().clone() for p in actor]
+        wide_rollout = _wide(rollout)
+        alpha = 1.0
+        for backtracks in range(self.max_backtracks + 2):
+            acting = self._acting_params(obs)
+            if alpha == 0.0 or float(self._family.kl(_wide(acting), wide_rollout).max()) <= eps:
+                return alpha, backtracks, acting
+            alpha = 0.0 if backtracks == self.max_backtracks else 0.5 * alpha
+            with th.no_grad():
+                for p, old, new in zip(actor, theta_old, theta_new, strict=True):
+                    p.copy_(old + alpha * (new - old) if alpha > 0 else old)
+        raise AssertionError("unreachable: alpha = 0 returns")  # pragma: no cover
+
+    def _update_stats(self, update: TrustRegionUpdate, backtracks: int) -> dict[str, float]:
+        family = self._family
+        rollout = _wide(update.rollout)
+        kl = family.kl(_wide(update.acting), rollout)
+        kl_proj = family.kl(_wide(update.projected), rollout)
+        entropy = family.entropy(_wide(update.acting))
+        return {
+            "kl_bound": update.kl_bound,
+            "kl_max": float(kl.max()),
+            "kl_mean": float(kl.mean()),
+            "kl_projected_max": float(kl_proj.max()),
+            "kl_projected_mean": float(kl_proj.mean()),
+            "entropy": float(entropy.mean()),
+            "entropy_min": float(entropy.min()),
+            "entropy_projected_min": float(family.entropy(_wide(update.projected)).min()),
+            "min_entropy": update.min_entropy,
+            "line_search_step": update.step,
+            "line_search_backtracks": float(backtracks),
+        }
+
+    def _log(self, losses: dict[str, Any], stats: dict[str, float]) -> None:
+        log = losses["log"]
+        buf = self.rollout_buffer
+        explained_var = explained_variance(buf.values.flatten(), buf.returns.flatten())
+        self.logger.record("train/entropy_loss", np.mean(log["entropy"]))
+        self.logger.record("train/policy_gradient_loss", np.mean(log["pg"]))
+        self.logger.record("train/value_loss", np.mean(log["value"]))
+        self.logger.record("train/approx_kl", np.mean(log["approx_kl"]))
+        self.logger.record("train/clip_fraction", np.mean(log["clip"]))
+        self.logger.record("train/loss", losses["loss"])
+        self.logger.record("train/explained_variance", explained_var)
+        if hasattr(self.policy, "log_std"):
+            self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if losses["clip_range"] is not None:
+            self.logger.record("train/clip_range", losses["clip_range"])
+        if losses["clip_range_vf"] is not None:
+            self.logger.record("train/clip_range_vf", losses["clip_range_vf"])
+        for key, value in stats.items():
+            self.logger.record(f"trust_region/{key}", value)
+        self.trust_region_history.append({"iteration": len(self.trust_region_history), **stats})
+
+
+def _wide(params: Params) -> Params:
+    """float64 copies, for the bound tests (the KL of float32 parameters, without rounding)."""
+    return tuple(p.double() for p in params)
