@@ -244,6 +244,23 @@ class PPOProj(PPOInq):
             ]
         return [named[n] for n in self._actor_names]
 
+    def _evaluate(self, obs: Any, actions: th.Tensor) -> tuple[th.Tensor, Params]:
+        """Values and acting-distribution parameters of a minibatch, with their graph."""
+        policy = self.policy
+        if type(policy).evaluate_actions is not ActorCriticPolicy.evaluate_actions:
+            # a policy with its own evaluate_actions: its distribution is the last one built
+            values, _, _ = policy.evaluate_actions(obs, actions)
+            return values, self._family.params(policy.action_dist)
+        # SB3's evaluate_actions without its log_prob and entropy, which the projection replaces
+        features = policy.extract_features(obs)
+        if policy.share_features_extractor:
+            latent_pi, latent_vf = policy.mlp_extractor(features)
+        else:
+            latent_pi = policy.mlp_extractor.forward_actor(features[0])
+            latent_vf = policy.mlp_extractor.forward_critic(features[1])
+        dist = policy._get_action_dist_from_latent(latent_pi)
+        return policy.value_net(latent_vf), self._family.params(dist)
+
     def _acting_params(self, obs: Any) -> Params:
         with th.no_grad():
             return detach_params(self._family.params(self.policy.get_distribution(obs)))
@@ -331,8 +348,7 @@ class PPOProj(PPOInq):
                 mb = _take(data, idx)
                 q = index_params(rollout, idx)
                 actions = mb.actions.long().flatten() if discrete else mb.actions
-                values, _, _ = policy.evaluate_actions(mb.observations, actions)
-                raw = family.params(policy.action_dist)  # the distribution evaluate_actions built
+                values, raw = self._evaluate(mb.observations, actions)
                 with th.no_grad():
                     active = family.kl(detach_params(raw), q) > eps
                 log["active"].append(float(active.float().mean()))

@@ -1,4 +1,5 @@
-"""Throughput of PPO vs PPO-Inq and TRPO vs TRPO-Inq (SB3), side by side in one process.
+"""Throughput of PPO vs PPO-Inq, TRPO vs TRPO-Inq and PPO vs PPOProj (SB3), side by side in one
+process.
 
 Each pair trains for the same number of steps with the same seed and SB3 defaults (one
 ``DummyVecEnv``, one torch thread). Repetitions alternate the order (base first, then Inq first)
@@ -20,6 +21,10 @@ cost of the wrapper from the cost of the projection layer itself. ``--softmax-me
 soft-max projection of the ``Discrete`` cases (``policy_kwargs={"softmax_method": ...}``; the
 policy's default otherwise).
 
+``--pairs PPOProj`` compares SB3's ``PPO`` with [`PPOProj`][rl.ppo_proj.PPOProj] at its defaults
+(the per-state trust region, the regression term and the line search; the same entropy schedule
+as PPO-Inq, so ``--inactive`` applies to it too); in the table it is the variant of base ``PPO``.
+
 Usage:
 
 ```
@@ -27,6 +32,7 @@ python -m experiments.benchmarks.sb3 [--steps 10000] [--reps 3] [--envs CartPole
                                 [--inactive] [--softmax-method tempered]
 python -m experiments.benchmarks.sb3 --envs Pendulum-v1-gSDE MultiDiscrete MultiBinary \
                                 BitFlipping-dict FakeImage-cnn
+python -m experiments.benchmarks.sb3 --pairs PPOProj --envs Pendulum-v1
 ```
 
 """
@@ -46,7 +52,11 @@ import torch
 from experiments.studies.sb3_variants import make_variant
 from projection_layers.functional import METHODS
 
-PAIRS = ("PPO", "TRPO")
+PAIRS = ("PPO", "TRPO", "PPOProj")
+"""The pairs: the base algorithm and its variant (`VARIANTS`)."""
+DEFAULT_PAIRS = ("PPO", "TRPO")
+VARIANTS = {"PPO": ("PPO", "PPO-Inq"), "TRPO": ("TRPO", "TRPO-Inq"), "PPOProj": ("PPO", "PPOProj")}
+"""``pair -> (base, variant)``, names of `make_variant()` or ``"PPOProj"``."""
 
 
 def _sb3_env(name: str, **kwargs: Any) -> Callable[[], Any]:
@@ -81,7 +91,8 @@ def time_learn(
     """CPU and wall seconds spent in ``learn(steps)`` of one variant (construction excluded).
 
     Args:
-        algo: a variant of [`ALGOS`][experiments.studies.sb3_variants.ALGOS].
+        algo: a variant of [`ALGOS`][experiments.studies.sb3_variants.ALGOS], or ``"PPOProj"``
+            (PPO's keyword arguments and ``inq_kwargs``, as ``PPO-Inq``).
         env_id: a gymnasium id or a name of `CASES`.
         steps: total timesteps.
         seed: seed of the algorithm.
@@ -91,12 +102,25 @@ def time_learn(
         ``(cpu_seconds, wall_seconds)`` of ``learn``.
     """
     make_env, policy, kwargs = CASES.get(env_id, (lambda: env_id, "MlpPolicy", {}))
-    model = make_variant(
-        algo, make_env(), seed=seed, kwargs=kwargs, inq_kwargs=inq_kwargs, policy=policy
-    )
+    if algo == "PPOProj":
+        model = _ppo_proj(make_env(), seed, kwargs, inq_kwargs, policy)
+    else:
+        model = make_variant(
+            algo, make_env(), seed=seed, kwargs=kwargs, inq_kwargs=inq_kwargs, policy=policy
+        )
     cpu, wall = time.process_time(), time.perf_counter()
     model.learn(steps)
     return time.process_time() - cpu, time.perf_counter() - wall
+
+
+def _ppo_proj(
+    env: Any, seed: int, kwargs: dict[str, Any], inq_kwargs: dict[str, Any], policy: str
+) -> Any:
+    import rl
+
+    kw = {**kwargs, **inq_kwargs}
+    kw["policy_kwargs"] = {**kwargs.get("policy_kwargs", {}), **inq_kwargs.get("policy_kwargs", {})}
+    return rl.PPOProj(policy, env, seed=seed, device="cpu", verbose=0, **kw)
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, object]]:
@@ -117,7 +141,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         default=["CartPole-v1", "Pendulum-v1"],
         help=f"gymnasium ids or cases: {', '.join(CASES)}",
     )
-    parser.add_argument("--pairs", nargs="+", default=list(PAIRS), choices=PAIRS)
+    parser.add_argument("--pairs", nargs="+", default=list(DEFAULT_PAIRS), choices=PAIRS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--inactive", action="store_true", help="Inq with a bound below every entropy (-50 nats)"
@@ -151,8 +175,9 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         for pair in args.pairs:
             base_t: list[tuple[float, float]] = []
             inq_t: list[tuple[float, float]] = []
+            base, variant = VARIANTS[pair]
             for rep in range(args.reps):
-                order = [(pair, base_t), (f"{pair}-Inq", inq_t)]
+                order = [(base, base_t), (variant, inq_t)]
                 for algo, out in order if rep % 2 == 0 else order[::-1]:
                     out.append(time_learn(algo, env_id, args.steps, args.seed + rep, inq_kwargs))
             ratios = [b[0] / i[0] for b, i in zip(base_t, inq_t, strict=True)]
@@ -162,6 +187,7 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
                 {
                     "env": env_id,
                     "pair": pair,
+                    "variant": variant,
                     "base_steps_per_s": args.steps / statistics.median(t[0] for t in base_t),
                     "inq_steps_per_s": args.steps / statistics.median(t[0] for t in inq_t),
                     "ratio": ratio,
@@ -172,14 +198,15 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
             )
     print()
     print(
-        "| env | base | base steps/s (CPU) | Inq steps/s (CPU) | Inq/base | cost | "
-        "Inq/base (wall) | per-rep ratios (CPU) |"
+        "| env | base | variant | base steps/s (CPU) | variant steps/s (CPU) | variant/base | "
+        "cost | variant/base (wall) | per-rep ratios (CPU) |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---|")
+    print("|---|---|---|---:|---:|---:|---:|---:|---|")
     for r in rows:
         per_rep = ", ".join(f"{x:.3f}" for x in r["ratios"])  # type: ignore[attr-defined]
         print(
-            f"| {r['env']} | {r['pair']} | {r['base_steps_per_s']:.0f} | "
+            f"| {r['env']} | {VARIANTS[r['pair']][0]} | {r['variant']} | "
+            f"{r['base_steps_per_s']:.0f} | "
             f"{r['inq_steps_per_s']:.0f} | {r['ratio']:.3f} | {r['cost_percent']:+.1f}% | "
             f"{r['wall_ratio']:.3f} | {per_rep} |"
         )
