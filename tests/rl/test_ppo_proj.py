@@ -307,7 +307,12 @@ def test_gaussian_trust_region_keeps_kl_and_absolute_entropy(
     assert torch.isfinite(out_mean).all() and torch.isfinite(out_scale).all()
     pi = _torch_gaussian(out_mean, out_scale)
     tol = 1e-4 if dtype == torch.float32 else 1e-9
-    assert float(kl_divergence(pi, q).max()) <= eps * (1 + tol) + tol * 1e-2
+    # the projected mean is a float: a step of sigma_q sqrt(2 eps) from mu_q is represented to
+    # ulp(mu_q), which moves the mean part of the KL by up to sqrt(2 eps d) ulp(mu_q) / sigma_q
+    q_sigma_min = q_scale if not full else torch.diagonal(q_scale, dim1=-2, dim2=-1)
+    ulp = torch.finfo(dtype).eps * q_mean.abs().amax(-1).double()
+    represent = math.sqrt(2 * eps * d) * ulp / q_sigma_min.amin(-1).double()
+    assert bool((kl_divergence(pi, q) <= eps * (1 + tol) + tol * 1e-2 + 4 * represent).all())
     assert float(pi.entropy().min()) >= beta - tol * max(1.0, abs(beta))
 
 
