@@ -350,9 +350,10 @@ class PPOProj(PPOInq):
                 actions = mb.actions.long().flatten() if discrete else mb.actions
                 values, raw = self._evaluate(mb.observations, actions)
                 with th.no_grad():
-                    active = family.kl(detach_params(raw), q) > eps
-                log["active"].append(float(active.float().mean()))
-                if bool(active.any()):
+                    active = family.outside(detach_params(raw), q, eps)
+                n_active = int(active.sum())
+                log["active"].append(n_active / active.numel())
+                if n_active:
                     proj = family.project(raw, q, eps, beta, self.exact)
                     reg = family.kl(raw, detach_params(proj)).mean()
                 else:  # the projection is the identity and the regression term zero

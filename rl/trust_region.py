@@ -96,6 +96,10 @@ class TrustRegionFamily:
         """The log-probability of ``actions`` (as SB3's rollout buffer stores them), ``[batch]``."""
         raise NotImplementedError
 
+    def outside(self, p: Params, q: Params, eps: float) -> Tensor:
+        r"""Where $\mathrm{KL}(p\|q) > \epsilon$ (the projection is active), ``[batch]`` bool."""
+        return self.kl(p, q) > eps
+
     def project(self, p: Params, q: Params, eps: float, min_entropy: float, exact: bool) -> Params:
         r"""The projection of p onto $\mathrm{KL}(\cdot\|q) \le \epsilon$,
         $\mathcal H \ge$ ``min_entropy``, per state (differentiable in p)."""
@@ -151,16 +155,19 @@ def gaussian_trust_region(
         param = th.tril(scale, -1) + th.diag_embed(diag.log())
     beta_rel = (q_entropy.detach() - min_entropy).clamp_min(0.0)
     paper = beta_rel < eps
-    # rows where beta_s >= eps get beta_s = 0 here (valid) and are replaced below
+    n_paper = int(paper.sum())
+    if n_paper == paper.numel():
+        return entropy_kl_projection(mean, param, q_mean, q_scale, eps, beta_rel, exact)
+    # entropy step with the absolute bound, then the KL step alone
+    ent_param = _entropy_step(param, diagonal, beta_rel, q_scale)
+    kl_mean, kl_scale = kl_projection(mean, ent_param, q_mean, q_scale, eps, exact)
+    if n_paper == 0:
+        return kl_mean, kl_scale
+    # rows where beta_s >= eps get beta_s = 0 in the paper's step (valid) and are replaced
     beta_paper = th.where(paper, beta_rel, th.zeros_like(beta_rel))
     out_mean, out_scale = entropy_kl_projection(
         mean, param, q_mean, q_scale, eps, beta_paper, exact
     )
-    if bool(paper.all()):
-        return out_mean, out_scale
-    # entropy step with the absolute bound, then the KL step alone
-    ent_param = _entropy_step(param, diagonal, beta_rel, q_scale)
-    kl_mean, kl_scale = kl_projection(mean, ent_param, q_mean, q_scale, eps, exact)
     rows = paper.unsqueeze(-1)
     out_mean = th.where(rows, out_mean, kl_mean)
     out_scale = th.where(rows if diagonal else rows.unsqueeze(-1), out_scale, kl_scale)
@@ -208,6 +215,14 @@ class GaussianFamily(TrustRegionFamily):
             z = (actions - mean) / scale
             return (-0.5 * z.square() - scale.log()).sum(-1) - 0.5 * mean.shape[-1] * LOG_2PI
         return gaussian_log_prob(actions.unsqueeze(-2), mean, scale).squeeze(-1)
+
+    def outside(self, p: Params, q: Params, eps: float) -> Tensor:
+        if p[1].dim() != p[0].dim():
+            return self.kl(p, q) > eps
+        # the diagonal KL in few operations: this test runs on every minibatch
+        ratio = p[1] / q[1]
+        z = (p[0] - q[0]) / q[1]
+        return 0.5 * (ratio.square() + z.square() - 1.0).sum(-1) - ratio.log().sum(-1) > eps
 
     def project(self, p: Params, q: Params, eps: float, min_entropy: float, exact: bool) -> Params:
         return gaussian_trust_region(p[0], p[1], q[0], q[1], eps, min_entropy, exact)
