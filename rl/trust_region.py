@@ -18,7 +18,7 @@ for every state s, where q is the rollout policy and $\beta$ the absolute entrop
   relative bound $\beta_s = \mathcal H(q_s) - \beta$ (see `gaussian_trust_region()`).
 * `SoftmaxFamily` (``Discrete``, ``MultiDiscrete``, ``MultiBinary``; a Bernoulli bit is a
   two-category factor): the categorical KL + entropy projection
-  ([`SoftmaxEntropyKLProjection`][projection_layers.SoftmaxEntropyKLProjection]) on the factors'
+  (``projection_layers.SoftmaxEntropyKLProjection``) on the factors'
   log-probabilities side by side, with the KL and the entropy of the whole product.
 
 Parameters are tuples of tensors with a leading batch dimension, so that the trainer can index,
@@ -42,6 +42,7 @@ from stable_baselines3.common.distributions import (
 from torch import Tensor
 from torch.distributions import MultivariateNormal, Normal
 
+from projection_layers import SoftmaxEntropyKLProjection
 from projection_layers.functional import (
     LOG_2PI,
     entropy_kl_projection,
@@ -280,8 +281,6 @@ class SoftmaxFamily(TrustRegionFamily):
 
     def project(self, p: Params, q: Params, eps: float, min_entropy: float, exact: bool) -> Params:
         if self._layer is None or self._layer.exact != exact:
-            from projection_layers import SoftmaxEntropyKLProjection
-
             sizes = self.sizes if len(self.sizes) > 1 else None
             self._layer = SoftmaxEntropyKLProjection(eps, min_entropy, sizes=sizes, exact=exact)
         return (self._layer(p[0], q[0], eps=eps, min_entropy=min_entropy),)
