@@ -383,3 +383,15 @@ def test_softmax_family_matches_torch_distributions():
     sample = b.sample()
     torch.testing.assert_close(bits.log_prob((lb,), sample), b.log_prob(sample).sum(-1))
     torch.testing.assert_close(bits.entropy((lb,)), b.entropy().sum(-1))
+
+
+@pytest.mark.slow
+def test_benchmark_compares_ppo_and_ppoproj(capsys):
+    from experiments.benchmarks import sb3 as bench_sb3
+
+    rows = bench_sb3.main(
+        ["--steps", "32", "--reps", "1", "--envs", "Pendulum-v1", "--pairs", "PPOProj"]
+    )
+    assert [(r["pair"], r["variant"]) for r in rows] == [("PPOProj", "PPOProj")]
+    assert rows[0]["ratio"] > 0
+    assert "| Pendulum-v1 | PPO | PPOProj |" in capsys.readouterr().out
