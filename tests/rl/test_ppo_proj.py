@@ -395,3 +395,18 @@ def test_benchmark_compares_ppo_and_ppoproj(capsys):
     assert [(r["pair"], r["variant"]) for r in rows] == [("PPOProj", "PPOProj")]
     assert rows[0]["ratio"] > 0
     assert "| Pendulum-v1 | PPO | PPOProj |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_dict_observations_train_within_the_bound():
+    from stable_baselines3.common.envs import BitFlippingEnv
+
+    model = PPOProj(
+        "MultiInputPolicy", BitFlippingEnv(n_bits=4), n_steps=64, batch_size=32, n_epochs=2, seed=0
+    )
+    model.learn(192)
+    assert len(model.trust_region_history) == 3
+    for entry in model.trust_region_history:
+        assert entry["kl_max"] <= entry["kl_bound"]
+        assert entry["entropy_min"] >= entry["min_entropy"] - ENT_TOL
+    assert isinstance(model.last_update.observations, dict)
