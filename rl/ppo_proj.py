@@ -18,9 +18,15 @@ same linear schedule of $\beta_t$. The update differs from PPO's in three places
    policy's, $\theta_{old} + \alpha(\theta - \theta_{old})$ with $\alpha = 1, \frac12,
    \frac14, \dots$ (0 after ``max_backtracks`` halvings), until
    $\max_s \mathrm{KL}(\pi_\theta(\cdot|s)\|q(\cdot|s)) \le \epsilon$ over all the rollout's
-   states. The acting policy after the update is then within the trust region on every state
-   it was trained on, exactly (to float rounding: the test is in float64 on the float32
-   parameters). Value-function parameters are not moved back (see `PPOProj`).
+   states, for the acting policy with the bound of the update, and also with the schedule's next
+   bound (the policy that acts in the next rollout: near the largest entropy, one step of the
+   schedule alone can move a soft-max policy by most of $\epsilon$); where the schedule's step
+   alone moves the rollout policy by more than $\epsilon$, the update may not add to it (the
+   largest KL with the next bound stays at most that of the schedule alone, ``kl_max_schedule``).
+   The acting policy after the update is
+   then within the trust region on every state it was trained on, exactly (to float rounding:
+   the test is in float64 on the float32 parameters). Value-function parameters are not moved
+   back (see `PPOProj`).
 
 Metrics (SB3's logger, hence TensorBoard, as ``trust_region/<key>``; and `trust_region_history`):
 
@@ -35,6 +41,8 @@ Metrics (SB3's logger, hence TensorBoard, as ``trust_region/<key>``; and `trust_
 | ``min_entropy`` | the bound $\beta_t$ of the update |
 | ``entropy_projected_min`` | smallest entropy of the projected policy (1) |
 | ``line_search_step``, ``line_search_backtracks`` | the $\alpha$ kept, and the halvings |
+| ``kl_max_next_bound`` | ``kl_max`` for the acting policy with the schedule's next bound (1) |
+| ``kl_max_schedule`` | the same for the rollout policy's network: the schedule's step alone (1) |
 | ``regression_loss`` | mean of the regression term over the minibatches |
 
 All per-state KLs are $\mathrm{KL}(\pi_{new}(\cdot|s)\|\pi_{old}(\cdot|s))$ of the whole action
@@ -279,6 +287,11 @@ class PPOProj(PPOInq):
         theta_old = [p.detach().clone() for p in actor]
         stats = self._next_rollout_kl(obs, rollout, actor)
         self._previous = (theta_old, beta)
+        beta_next = self._next_bound()
+        # what the schedule's step alone does to the rollout policy (0 when the bound stays)
+        kl_schedule = 0.0
+        if beta_next != beta:
+            kl_schedule = self._kl_max_at(obs, _wide(rollout), beta_next)
 
         losses = self._epochs(data, rollout, eps, beta)
 
@@ -287,9 +300,13 @@ class PPOProj(PPOInq):
             projected = detach_params(
                 family.project(self._acting_params(obs), rollout, eps, beta, self.exact)
             )
-        step, backtracks, acting = self._line_search(obs, rollout, actor, theta_old, eps)
+        step, backtracks, acting, kl_next_bound = self._line_search(
+            obs, rollout, actor, theta_old, eps, beta_next, max(eps, kl_schedule)
+        )
         self.last_update = TrustRegionUpdate(obs, rollout, projected, acting, eps, beta, step)
         stats.update(self._update_stats(self.last_update, backtracks))
+        stats["kl_max_next_bound"] = kl_next_bound
+        stats["kl_max_schedule"] = kl_schedule
         stats.update(losses["trust_region"])
         self._log(losses, stats)
 
@@ -412,6 +429,24 @@ class PPOProj(PPOInq):
             },
         }
 
+    def _next_bound(self) -> float:
+        """The bound the schedule gives the next iteration (the one the next rollout acts with)."""
+        schedule = self.entropy_schedule
+        if schedule is None or schedule.start is None:
+            return self.policy.min_entropy
+        return schedule.value(schedule.iteration)
+
+    def _kl_max_at(self, obs: Any, wide_rollout: Params, bound: float) -> float:
+        """Largest per-state KL(acting policy with entropy bound ``bound`` || rollout policy)."""
+        policy = self.policy
+        now = policy.min_entropy
+        try:
+            policy.min_entropy = bound
+            acting = self._acting_params(obs)
+        finally:
+            policy.min_entropy = now
+        return float(self._family.kl(_wide(acting), wide_rollout).max())
+
     def _line_search(
         self,
         obs: Any,
@@ -419,17 +454,25 @@ class PPOProj(PPOInq):
         actor: list[th.nn.Parameter],
         theta_old: list[th.Tensor],
         eps: float,
-    ) -> tuple[float, int, Params]:
+        beta_next: float,
+        next_tol: float,
+    ) -> tuple[float, int, Params, float]:
         r"""Halve $\alpha$ in $\theta_{old} + \alpha(\theta - \theta_{old})$ until the largest
-        per-state KL to the rollout policy is $\le \epsilon$; returns $(\alpha,$ halvings,
-        acting parameters$)$."""
+        per-state KL to the rollout policy is $\le \epsilon$ with the bound of the update and
+        $\le$ ``next_tol`` with the schedule's next bound ``beta_next`` (the policy of the next
+        rollout); returns $(\alpha,$ halvings, acting parameters, the largest KL with the next
+        bound$)$."""
         theta_new = [p.detach().clone() for p in actor]
         wide_rollout = _wide(rollout)
         alpha = 1.0
         for backtracks in range(self.max_backtracks + 2):
             acting = self._acting_params(obs)
-            if alpha == 0.0 or float(self._family.kl(_wide(acting), wide_rollout).max()) <= eps:
-                return alpha, backtracks, acting
+            kl_now = float(self._family.kl(_wide(acting), wide_rollout).max())
+            kl_next = kl_now
+            if beta_next != self.policy.min_entropy:
+                kl_next = self._kl_max_at(obs, wide_rollout, beta_next)
+            if alpha == 0.0 or (kl_now <= eps and kl_next <= next_tol):
+                return alpha, backtracks, acting, kl_next
             alpha = 0.0 if backtracks == self.max_backtracks else 0.5 * alpha
             with th.no_grad():
                 for p, old, new in zip(actor, theta_old, theta_new, strict=True):

@@ -96,13 +96,8 @@ class Guarantee:
         self.model = model
         self.train = model.train
         model.train = self
-        self.kl_acting, self.kl_projected, self.steps, self.active, self.ent_gap = (
-            [],
-            [],
-            [],
-            [],
-            [],
-        )
+        self.kl_acting, self.kl_projected, self.kl_upcoming = [], [], []
+        self.steps, self.active, self.ent_gap = [], [], []
 
     def __call__(self):
         model = self.model
@@ -116,6 +111,16 @@ class Guarantee:
         new = torch_dist(model.policy, obs)
         self.kl_acting.append(float(kl(new, old).max()) / eps)
         self.ent_gap.append(float(entropy(new).min()) - beta)
+        # the policy of the next rollout: the same network with the schedule's next bound
+        schedule = model.entropy_schedule
+        beta_next = schedule.value(schedule.iteration)
+        model.policy.min_entropy = frozen.min_entropy = beta_next
+        upcoming = torch_dist(model.policy, obs)
+        schedule_only = float(kl(torch_dist(frozen, obs), old).max()) / eps
+        model.policy.min_entropy = frozen.min_entropy = beta
+        # within eps, or no further than the schedule's step alone takes the rollout policy
+        self.kl_upcoming.append(float(kl(upcoming, old).max()) / eps / max(1.0, schedule_only))
+        self.ent_gap.append(float(entropy(upcoming).min()) - beta_next)
         update = model.last_update
         q = torch_dist(frozen, update.observations)  # the rollout policy, from its own copy
         proj = from_params(model._family, update.projected, q)
@@ -127,6 +132,7 @@ class Guarantee:
     def check(self):
         assert self.kl_acting and max(self.kl_acting) <= 1 + KL_TOL, self.kl_acting
         assert max(self.kl_projected) <= 1 + KL_TOL, self.kl_projected
+        assert max(self.kl_upcoming) <= 1 + KL_TOL, self.kl_upcoming
         assert min(self.ent_gap) >= -ENT_TOL, self.ent_gap
 
 
