@@ -18,8 +18,8 @@ for every state s, where q is the rollout policy and $\beta$ the absolute entrop
   relative bound $\beta_s = \mathcal H(q_s) - \beta$ (see `gaussian_trust_region()`).
 * `SoftmaxFamily` (``Discrete``, ``MultiDiscrete``, ``MultiBinary``; a Bernoulli bit is a
   two-category factor): the categorical KL + entropy projection
-  (``projection_layers.SoftmaxEntropyKLProjection``) on the factors'
-  log-probabilities side by side, with the KL and the entropy of the whole product.
+  ([`SoftmaxEntropyKLProjection`][projection_layers.softmax_kl.SoftmaxEntropyKLProjection]) on
+  the factors' log-probabilities side by side, with the KL and the entropy of the whole product.
 
 Parameters are tuples of tensors with a leading batch dimension, so that the trainer can index,
 detach and concatenate them without knowing the family.

@@ -327,7 +327,10 @@ def test_gaussian_trust_region_keeps_kl_and_absolute_entropy(
     q_sigma_min = q_scale if not full else torch.diagonal(q_scale, dim1=-2, dim2=-1)
     ulp = torch.finfo(dtype).eps * q_mean.abs().amax(-1).double()
     represent = math.sqrt(2 * eps * d) * ulp / q_sigma_min.amin(-1).double()
-    assert bool((kl_divergence(pi, q) <= eps * (1 + tol) + tol * 1e-2 + 4 * represent).all())
+    # and the KL of a full covariance is as accurate as the solves with q's Cholesky factor
+    cond = torch.linalg.cond(q_scale.double()) if full else torch.ones(16, dtype=torch.float64)
+    rel = tol + 64 * torch.finfo(dtype).eps * cond
+    assert bool((kl_divergence(pi, q) <= eps * (1 + rel) + tol * 1e-2 + 4 * represent).all())
     assert float(pi.entropy().min()) >= beta - tol * max(1.0, abs(beta))
 
 
