@@ -419,3 +419,15 @@ def test_dict_observations_train_within_the_bound():
         assert entry["kl_max"] <= entry["kl_bound"]
         assert entry["entropy_min"] >= entry["min_entropy"] - ENT_TOL
     assert isinstance(model.last_update.observations, dict)
+
+
+@pytest.mark.slow
+def test_image_observations_train_and_the_shared_cnn_moves_with_the_policy():
+    from stable_baselines3.common.envs import FakeImageEnv
+
+    env = FakeImageEnv(screen_height=36, screen_width=36, n_channels=1)
+    model = PPOProj("CnnPolicy", env, n_steps=64, batch_size=32, n_epochs=2, seed=0)
+    model.learn(128)
+    assert all(e["kl_max"] <= e["kl_bound"] for e in model.trust_region_history)
+    assert "features_extractor.cnn.0.weight" in model._actor_names
+    assert "value_net.weight" not in model._actor_names
