@@ -218,11 +218,16 @@ class _EntropyScheduleMixin:
         finally:
             self._iteration = self._log_interval = None
 
-    def train(self) -> None:
-        """The base class's update, then the iteration's log: SB3 writes it between the rollout
-        and the update; here it follows the update, so that it holds the KL between the policy
-        before and after it (``policy/kl_old_new``) and the update's own ``train/*`` values."""
+    def _policy_update(self) -> None:
+        """One policy iteration's update: the base class's ``train`` (a subclass with its own
+        update overrides this, and keeps the logging of `train`)."""
         super().train()  # type: ignore[misc]
+
+    def train(self) -> None:
+        """The iteration's update, then its log: SB3 writes it between the rollout and the
+        update; here it follows the update, so that it holds the KL between the policy before
+        and after it (``policy/kl_old_new``) and the update's own ``train/*`` values."""
+        self._policy_update()
         if self._iteration is None:  # outside learn
             return
         self._iteration += 1

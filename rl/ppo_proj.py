@@ -275,8 +275,9 @@ class PPOProj(PPOInq):
 
     # --- one iteration ------------------------------------------------------------------------
 
-    def train(self) -> None:
-        """One policy iteration: projected minibatch updates, then the line search."""
+    def _policy_update(self) -> None:
+        """One policy iteration: projected minibatch updates, then the line search (``train``,
+        PPOInq's, runs it and then writes the iteration's log)."""
         policy, family = self.policy, self._family
         eps, beta = self.current_kl_bound(), policy.min_entropy
         policy.set_training_mode(False)
