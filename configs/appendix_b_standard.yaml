@@ -10,7 +10,7 @@
 # variant and task).
 experiment: appendix_b
 envs: [Hopper-v5, HalfCheetah-v5]
-algos: [TRPO, TRPO-Inq, PPO, PPO-Inq, PPO-BonusEnt]
+algos: [TRPO, TRPO-Inq, PPO, PPO-Inq, PPO-BonusEnt, PPO-Proj]
 seeds: [0, 1, 2]
 total_timesteps: 1000000
 normalize: true

@@ -75,6 +75,7 @@ from experiments.studies.plotting import (
 )
 from experiments.studies.sb3_variants import (
     ALGOS,
+    VARIANT_NAMES,
     check_base_kwargs,
     final_value,
     history_lists,
@@ -127,7 +128,9 @@ class Config:
 
     Attributes:
         envs: gymnasium ids of the tasks (continuous actions; ``Discrete`` tasks work too).
-        algos: variants to run, a subset of `ALGOS`.
+        algos: variants to run, a subset of
+            [`VARIANT_NAMES`][experiments.studies.sb3_variants.VARIANT_NAMES] (default: the
+            paper's five, `ALGOS`).
         seeds: one run per (env, algo, seed).
         total_timesteps: environment steps per run (1M in the paper), ``>= 1``.
         trpo: keyword arguments of sb3-contrib's ``TRPO`` for ``TRPO`` and ``TRPO-Inq``, plus
@@ -158,6 +161,7 @@ class Config:
         default_factory=lambda: {"HalfCheetah-v5": {"target_kl": 0.04}}
     )
     ppo_env: dict[str, dict[str, Any]] = field(default_factory=dict)
+    ppo_proj: dict[str, Any] = field(default_factory=dict)
     normalize: bool = True
     bonus_ent_coef: float = 0.01
     entropy_end_std_ratio: float = 0.5
@@ -167,9 +171,11 @@ class Config:
     def __post_init__(self) -> None:
         if not self.envs:
             raise ValueError("envs must not be empty")
-        unknown = [a for a in self.algos if a not in ALGOS]
+        unknown = [a for a in self.algos if a not in VARIANT_NAMES]
         if not self.algos or unknown:
-            raise ValueError(f"algos must be a non-empty subset of {list(ALGOS)}, got {self.algos}")
+            raise ValueError(
+                f"algos must be a non-empty subset of {list(VARIANT_NAMES)}, got {self.algos}"
+            )
         if not self.seeds:
             raise ValueError("seeds must not be empty")
         if self.total_timesteps < 1:
@@ -277,6 +283,7 @@ def make_model(cfg: Config, env_id: str, algo: str, venv: Any, seed: int) -> Any
         kwargs=kwargs,
         bonus_ent_coef=cfg.bonus_ent_coef,
         inq_kwargs={"entropy_end": end},
+        proj_kwargs=cfg.ppo_proj,
     )
 
 
@@ -301,6 +308,9 @@ _HISTORY_KEYS = (
     "active_fraction",
     "kl_old_new",
 )
+
+
+_TRUST_REGION_KEYS = ("kl_max", "kl_next_mean", "kl_next_p99", "kl_next_max", "line_search_step")
 
 
 def run(cfg: Config, run: Run, writer: Any, checkpoint_dir: str | None = None) -> dict[str, Any]:
@@ -340,6 +350,12 @@ def run(cfg: Config, run: Run, writer: Any, checkpoint_dir: str | None = None) -
         if cfg.normalize:
             venv.save(str(Path(writer.log_dir) / "vecnormalize.pkl"))
     venv.close()
+    if variant(algo).trust_region:  # per iteration: what the trust region held
+        record["trust_region"] = {
+            key: [math.nan if h.get(key) is None else float(h[key]) for h in hist]
+            for hist in [model.trust_region_history]
+            for key in _TRUST_REGION_KEYS
+        }
     return {
         "env": env_id,
         "algo": algo,
@@ -369,7 +385,7 @@ def _figure(envs: list[str], algos: list[str], by_key: _ByKey, path: Path) -> No
     and the entropy of each variant's first run (bottom; dashed: the bound)."""
     from matplotlib.figure import Figure
 
-    colors = {a: f"C{i}" for i, a in enumerate(ALGOS)}
+    colors = {a: f"C{i}" for i, a in enumerate(VARIANT_NAMES)}
     fig = Figure(figsize=(4.0 * max(len(envs), 1), 6.5), layout="constrained")
     axes = fig.subplots(2, max(len(envs), 1), squeeze=False)
     for j, env in enumerate(envs):
@@ -528,7 +544,7 @@ def _claims_text(cfg: Config, by_key: _ByKey, envs: list[str], outdir: Path) -> 
     def finals(algo: str, tasks: list[str]) -> list[list[float]]:
         return [[r["final_return"] for _, r in by_key.get((env, algo), [])] for env in tasks]
 
-    pairs = [(a, variant(a).baseline) for a in cfg.algos if variant(a).bounded]
+    pairs = [(a, b) for a in cfg.algos for b in variant(a).baselines]
     pairs = [(x, y) for x, y in pairs if y in cfg.algos]
     complete = [e for e in envs if all(by_key.get((e, a)) for pair in pairs for a in pair)]
     if not pairs or not complete:

@@ -30,6 +30,7 @@ __all__ = [
     "ALGOS",
     "CHECKPOINT_ITERATIONS",
     "VARIANTS",
+    "VARIANT_NAMES",
     "TrainedRun",
     "Variant",
     "check_base_kwargs",
@@ -46,25 +47,38 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Variant:
-    """One of the five variants of Sec. 7.
+    """One of the five variants of Sec. 7, or ``PPO-Proj``.
 
     Attributes:
         name: its label, e.g. ``"PPO-Inq"``.
         base: the base algorithm, whose keyword arguments it takes: ``"trpo"`` or ``"ppo"``.
-        bounded: whether it enforces the hard entropy bound (the ``-Inq`` variants).
+        bounded: whether it enforces the hard entropy bound (the ``-Inq`` variants and
+            ``PPO-Proj``).
         entropy_bonus: whether it adds an entropy bonus to the loss (``PPO-BonusEnt``).
+        trust_region: whether its update goes through the per-state trust-region projection
+            ([`PPOProj`][rl.ppo_proj.PPOProj]).
     """
 
     name: str
     base: Literal["trpo", "ppo"]
     bounded: bool = False
     entropy_bonus: bool = False
+    trust_region: bool = False
 
     @property
     def baseline(self) -> str | None:
         """The unbounded variant a bounded one is judged against (``"PPO"`` for ``"PPO-Inq"``);
         ``None`` for the unbounded variants."""
         return self.base.upper() if self.bounded else None
+
+    @property
+    def baselines(self) -> tuple[str, ...]:
+        """Every variant a bounded one is judged against: its `baseline`, and for
+        ``PPO-Proj`` also ``PPO-Inq`` (the same entropy bound without the trust region)."""
+        if not self.bounded:
+            return ()
+        base = self.base.upper()
+        return (base, f"{base}-Inq") if self.trust_region else (base,)
 
 
 VARIANTS: dict[str, Variant] = {
@@ -75,12 +89,16 @@ VARIANTS: dict[str, Variant] = {
         Variant("PPO", "ppo"),
         Variant("PPO-Inq", "ppo", bounded=True),
         Variant("PPO-BonusEnt", "ppo", entropy_bonus=True),
+        Variant("PPO-Proj", "ppo", bounded=True, trust_region=True),
     )
 }
-"""Variant name -> its description, in the paper's order."""
+"""Variant name -> its description: the paper's five in its order, then ``PPO-Proj``."""
 
-ALGOS: tuple[str, ...] = tuple(VARIANTS)
-"""The names of the five variants of Sec. 7, in the paper's order."""
+ALGOS: tuple[str, ...] = tuple(n for n, v in VARIANTS.items() if not v.trust_region)
+"""The names of the five variants of Sec. 7, in the paper's order (the studies' default)."""
+
+VARIANT_NAMES: tuple[str, ...] = tuple(VARIANTS)
+"""Every variant a study can run: `ALGOS` and ``PPO-Proj``."""
 
 _ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu")
 
@@ -89,10 +107,10 @@ def variant(algo: str) -> Variant:
     """The description of the variant named ``algo``.
 
     Raises:
-        ValueError: for a name not in `ALGOS`.
+        ValueError: for a name not in `VARIANT_NAMES`.
     """
     if algo not in VARIANTS:
-        raise ValueError(f"algo must be one of {list(ALGOS)}, got {algo!r}")
+        raise ValueError(f"algo must be one of {list(VARIANT_NAMES)}, got {algo!r}")
     return VARIANTS[algo]
 
 
@@ -193,6 +211,7 @@ def make_variant(
     bonus_ent_coef: float = 0.01,
     inq_kwargs: dict[str, Any] | None = None,
     policy: Any = "MlpPolicy",
+    proj_kwargs: dict[str, Any] | None = None,
 ) -> Any:
     """The untrained model of one variant, on CPU.
 
@@ -204,12 +223,16 @@ def make_variant(
             ``policy_kwargs`` may name ``activation_fn`` as a string; ``n_envs`` is ignored
             (it belongs to the environment).
         bonus_ent_coef: ``ent_coef`` of ``PPO-BonusEnt``.
-        inq_kwargs: extra keyword arguments of the ``-Inq`` variants only (``entropy_start``,
+        inq_kwargs: extra keyword arguments of the bounded variants only (``entropy_start``,
             ``entropy_end``, ...); a ``policy_kwargs`` entry in it is merged into the policy's.
+        proj_kwargs: extra keyword arguments of ``PPO-Proj`` only (``kl_bound``,
+            ``trust_region_coeff``, ...). Its ``clip_range`` is ``None`` (the projection bounds
+            the step) unless given here.
         policy: the policy (alias or class).
 
     Returns:
-        A ``TRPO``, ``PPO``, [`TRPOInq`][rl.algos.TRPOInq] or [`PPOInq`][rl.algos.PPOInq].
+        A ``TRPO``, ``PPO``, [`TRPOInq`][rl.algos.TRPOInq], [`PPOInq`][rl.algos.PPOInq] or
+        [`PPOProj`][rl.ppo_proj.PPOProj].
     """
     from sb3_contrib import TRPO
     from stable_baselines3 import PPO
@@ -224,6 +247,10 @@ def make_variant(
         extra = copy.deepcopy(inq_kwargs or {})
         kw["policy_kwargs"].update(extra.pop("policy_kwargs", {}))
         kw.update(extra)
+    if spec.trust_region:
+        kw["clip_range"] = None
+        kw.update(copy.deepcopy(proj_kwargs or {}))
+        return rl.PPOProj(policy, env, seed=seed, device="cpu", verbose=0, **kw)
     classes = {("trpo", False): TRPO, ("trpo", True): rl.TRPOInq}
     classes |= {("ppo", False): PPO, ("ppo", True): rl.PPOInq}
     cls = classes[(spec.base, spec.bounded)]

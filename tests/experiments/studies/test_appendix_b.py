@@ -7,7 +7,8 @@ import re
 import pytest
 
 from experiments.runner import load_experiment, run_experiment
-from experiments.studies.appendix_b import ALGOS, Config, algo_kwargs, runs
+from experiments.studies.appendix_b import Config, algo_kwargs, runs
+from experiments.studies.sb3_variants import VARIANT_NAMES, variant
 from tests import ROOT
 
 
@@ -41,20 +42,23 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
     out = tmp_path / "out"
     config = ROOT / "configs" / "appendix_b_smoke.yaml"
     results = run_experiment(config, out=out, quiet=True)
-    assert len(results) == len(ALGOS)
+    assert len(results) == len(VARIANT_NAMES)
     d = 3  # Hopper's action dimension
     for run_id, res in results.items():
         assert res["timesteps"] == [256, 512]
         assert all(math.isfinite(r) for r in res["return"])
         assert math.isfinite(res["final_return"])
         assert res["resumed_at"] == []
-        if res["algo"].endswith("-Inq"):
+        if variant(res["algo"]).bounded:
             start, end = res["min_entropy"]
             assert start == pytest.approx(0.5 * d * math.log(2 * math.pi * math.e))  # H0
             assert end == pytest.approx(start + d * math.log(0.5))  # two iterations: start, end
             assert all(h >= b - 1e-5 for h, b in zip(res["entropy"], res["min_entropy"]))
         else:
             assert all(math.isnan(b) for b in res["min_entropy"])
+        if variant(res["algo"]).trust_region:  # the acting policy within the default bound
+            assert len(res["trust_region"]["kl_max"]) == 2
+            assert all(kl <= 0.03 * (1 + 1e-6) for kl in res["trust_region"]["kl_max"])
         run_dir = out / "tb" / run_id
         assert (run_dir / "model.zip").exists() and (run_dir / "vecnormalize.pkl").exists()
     # the entropy bonus changes PPO's update, the bound (inactive at this budget) does not
@@ -64,7 +68,7 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
     )
     assert list((out / "checkpoints").glob("*")) == []  # none left once the records are saved
     table = (out / "appendix_b.md").read_text()
-    for algo in ALGOS:
+    for algo in VARIANT_NAMES:
         assert f"| {algo} " in table
     bound_end = results["env=Hopper-v5,algo=PPO-Inq,seed=0"]["min_entropy"][-1]
     ppo_end = sum(results["env=Hopper-v5,algo=PPO,seed=0"]["entropy"]) / 2  # both of its iterations
