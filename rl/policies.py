@@ -53,7 +53,7 @@ from torch import nn
 
 from projection_layers.functional import DEFAULT_METHOD, gaussian_entropy_log_std
 from rl.distributions import (
-    ProjectedDiagGaussianDistribution,  # noqa: F401  (importable from here, as before)
+    ProjectedDiagGaussianDistribution,  # noqa: F401  (re-exported: rl.policies names it too)
     ProjectedDistribution,
     ProjectedStateDependentNoiseDistribution,
     max_bound,

@@ -31,14 +31,8 @@ from collections.abc import Sequence
 
 import torch as th
 import torch.nn.functional as F
-from stable_baselines3.common.distributions import (
-    BernoulliDistribution,
-    CategoricalDistribution,
-    DiagGaussianDistribution,
-    Distribution,
-    MultiCategoricalDistribution,
-    StateDependentNoiseDistribution,
-)
+from stable_baselines3.common import distributions as sb3
+from stable_baselines3.common.distributions import Distribution
 from torch import Tensor
 from torch.distributions import MultivariateNormal, Normal
 
@@ -297,13 +291,13 @@ def family_of(dist: Distribution) -> TrustRegionFamily:
     Raises:
         ValueError: for a distribution that is neither Gaussian nor categorical/Bernoulli.
     """
-    if isinstance(dist, CategoricalDistribution):
+    if isinstance(dist, sb3.CategoricalDistribution):
         return SoftmaxFamily([int(dist.action_dim)])
-    if isinstance(dist, MultiCategoricalDistribution):
+    if isinstance(dist, sb3.MultiCategoricalDistribution):
         return SoftmaxFamily([int(n) for n in dist.action_dims])
-    if isinstance(dist, BernoulliDistribution):
+    if isinstance(dist, sb3.BernoulliDistribution):
         return SoftmaxFamily([2] * int(dist.action_dims), bernoulli=True)
-    if isinstance(dist, DiagGaussianDistribution | StateDependentNoiseDistribution):
+    if isinstance(dist, sb3.DiagGaussianDistribution | sb3.StateDependentNoiseDistribution):
         return GaussianFamily()
     if isinstance(getattr(dist, "distribution", None), Normal | MultivariateNormal):
         return GaussianFamily()  # a custom distribution that has built a Gaussian
