@@ -349,8 +349,10 @@ class GaussianEntropyKLProjection(_TrustRegion):
 
     Args:
         eps: the KL bound, > 0.
-        beta: the entropy-loss bound, ``0 <= beta < eps`` (for beta >= eps the entropy bound is
-            superfluous and the paper's covariance step is not defined).
+        beta: the entropy-loss bound, ``0 <= beta < eps``: the paper's covariance step is
+            defined only there. (The entropy bound is not superfluous for beta >= eps: the KL
+            ball allows larger entropy losses; `rl.PPOProj` follows the entropy step with the
+            KL-only `kl_projection` in that case.)
         exact: land on $\mathrm{KL} = \epsilon$ whenever the KL bound is active, where the
             closed form of Sec. 3 can land inside (see [`kl`][projection_layers.kl]).
 
