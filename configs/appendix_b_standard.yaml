@@ -1,6 +1,6 @@
-# Appendix B at the standard MuJoCo budget: Hopper-v5 and HalfCheetah-v5, the five variants,
-# 3 seeds, 1M steps each (experiments/studies/appendix_b.py). 30 runs of 11-23 min each on one
-# CPU core (about 9 worker-hours): run it in the background, and commit the records in
+# Appendix B at the standard MuJoCo budget: Hopper-v5 and HalfCheetah-v5, the five variants and
+# PPO-Proj, 3 seeds, 1M steps each (experiments/studies/appendix_b.py). 36 runs of 11-26 min each
+# on one CPU core (about 11 worker-hours): run it in the background, and commit the records in
 # results/appendix_b_standard/runs/ as they finish, so another machine resumes.
 #   python -m experiments configs/appendix_b_standard.yaml --workers 2
 #   python -m experiments configs/appendix_b_standard.yaml --report-only
