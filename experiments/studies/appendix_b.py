@@ -468,10 +468,49 @@ def _bound_gap_text(envs: list[str], algos: list[str], by_key: _ByKey) -> str:
     ) + markdown_table(["entropy - bound (step)", *envs], gap_rows)
 
 
+def _kl_bound(cfg: Config) -> float:
+    """``PPO-Proj``'s ``kl_bound``: the config's, else `PPOProj`'s default."""
+    import inspect
+
+    from rl.ppo_proj import PPOProj
+
+    default = inspect.signature(PPOProj.__init__).parameters["kl_bound"].default
+    return float(cfg.ppo_proj.get("kl_bound", default))
+
+
+def _trust_region_text(cfg: Config, envs: list[str], algos: list[str], by_key: _ByKey) -> str:
+    """How far the acting policy of ``PPO-Proj`` moved, per iteration, on the states of the next
+    rollout (which its update did not see): the worst iteration of each run, as multiples of
+    the bound (empty without a trust-region variant)."""
+    eps = _kl_bound(cfg)
+    rows = []
+    for algo in [a for a in algos if variant(a).trust_region]:
+        for key, label in [
+            ("kl_next_mean", "mean"),
+            ("kl_next_p99", "99th pct"),
+            ("kl_next_max", "max"),
+        ]:
+            row = [f"{algo}: {label}"]
+            for env in envs:
+                worst = [
+                    np.nanmax(r["trust_region"][key]) / eps for _, r in by_key.get((env, algo), [])
+                ]
+                row.append(" / ".join(f"{w:.2f}" for w in worst) if worst else "n/a")
+            rows.append(row)
+    if not rows:
+        return ""
+    return (
+        f"\nPer-state KL between the acting policies of consecutive iterations, on the states of "
+        f"the later rollout (not trained on), in its worst iteration, as multiples of the bound "
+        f"eps = {eps:g}; one figure per seed:\n\n"
+    ) + markdown_table(["KL(new || old) / eps", *envs], rows)
+
+
 def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     """Writes ``appendix_b.png`` (return per iteration, entropy of the first run),
     ``appendix_b.md`` (final returns, mean +/- std over seeds; how close the -Inq policies stay to
-    the bound; where every variant's entropy ends; the claims with their intervals) and
+    the bound; where every variant's entropy ends; how far PPO-Proj's acting policy moved per
+    iteration; the claims with their intervals) and
     ``appendix_b_claims.png``, and prints the tables.
 
     Args:
@@ -487,6 +526,7 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     text = _returns_table(cfg, envs, algos, by_key, outdir / "appendix_b.md")
     text += _bound_gap_text(envs, algos, by_key)
     text += _end_entropy_text(cfg, by_key, envs, algos)
+    text += _trust_region_text(cfg, envs, algos, by_key)
     text += _claims_text(cfg, by_key, envs, outdir)
     write_text(outdir / "appendix_b.md", text)
     print(text)

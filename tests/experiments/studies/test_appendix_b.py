@@ -70,6 +70,9 @@ def test_smoke_runs_resumes_and_reports(tmp_path, capsys):
     table = (out / "appendix_b.md").read_text()
     for algo in VARIANT_NAMES:
         assert f"| {algo} " in table
+    kl_next = results["env=Hopper-v5,algo=PPO-Proj,seed=0"]["trust_region"]["kl_next_max"]
+    worst = max(k for k in kl_next if not math.isnan(k))  # none before the second rollout
+    assert re.search(rf"\| PPO-Proj: max +\| {worst / 0.03:.2f} ", table)
     bound_end = results["env=Hopper-v5,algo=PPO-Inq,seed=0"]["min_entropy"][-1]
     ppo_end = sum(results["env=Hopper-v5,algo=PPO,seed=0"]["entropy"]) / 2  # both of its iterations
     assert re.search(rf"\| bound at the end \(-Inq\) +\| {bound_end:.2f} ", table)
