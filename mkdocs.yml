@@ -37,8 +37,6 @@ plugins:
         python:
           paths: [.]
           options:
-            extensions:
-              - docs/hooks/griffe_examples.py:ExampleSections
             docstring_style: google
             show_source: false
             show_root_heading: true

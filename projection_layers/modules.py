@@ -83,7 +83,7 @@ class GaussianEntropyProjection(_BoundMixin):
             outside the range whose ``exp`` is a positive finite number of the dtype
             ([-87.3, 88.7] in float32; see the domain in the guide).
 
-    Example:
+    Examples:
         >>> proj = GaussianEntropyProjection(min_entropy=0.0)
         >>> std = proj(torch.full((4, 3), -5.0))   # entropy raised to 0 for each of 4 rows
     """
@@ -173,7 +173,7 @@ class SoftmaxEntropyProjection(_SoftmaxMethodMixin):
         ValueError: for a bound that is not finite, an unknown method, or an option the method
             does not have.
 
-    Example:
+    Examples:
         >>> proj = SoftmaxEntropyProjection(min_entropy=0.5)
         >>> log_p = proj(torch.tensor([[10.0, 0.0, 0.0]]))
         >>> dist = torch.distributions.Categorical(logits=log_p)
@@ -360,7 +360,7 @@ class GaussianEntropyKLProjection(_TrustRegion):
         ValueError: in ``forward``, as
             [`GaussianKLProjection`][projection_layers.GaussianKLProjection].
 
-    Example:
+    Examples:
         >>> proj = GaussianEntropyKLProjection(eps=0.1, beta=0.05)
         >>> mean_p, tril_p = proj.inverse(q_mean, q_scale_tril)
         >>> mean_p.requires_grad_(); tril_p.requires_grad_()

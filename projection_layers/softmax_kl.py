@@ -607,7 +607,7 @@ class SoftmaxEntropyKLProjection(nn.Module):
             ``MultiBinary`` as factors of 2); the bounds are on the totals.
         exact: land on the boundary of the active bounds; else possibly inside the KL ball.
 
-    Example:
+    Examples:
         >>> proj = SoftmaxEntropyKLProjection(eps=0.05, min_entropy=0.5)
         >>> log_p = proj(logits, old_log_probs)
         >>> dist = torch.distributions.Categorical(logits=log_p)

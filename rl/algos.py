@@ -19,7 +19,7 @@ of the user's callbacks), which lowers $\beta$ linearly once per iteration from 
 to ``entropy_end`` and logs the ``policy/*`` metrics to SB3's logger (TensorBoard with
 ``tensorboard_log=...``, in runs named ``PPO_1``, ``TRPO_1``, ... as SB3's).
 
-Example:
+Examples:
     >>> import rl
     >>> model = rl.PPOInq("MlpPolicy", "CartPole-v1", entropy_end=0.1, tensorboard_log="tb")
     >>> model.learn(20_000)
