@@ -11,6 +11,7 @@ EXPERIMENTS: dict[str, str] = {
     "fig1": "experiments.studies.fig1",
     "fig2": "experiments.studies.fig2",
     "bitflip_sensitivity": "experiments.studies.bitflip_sensitivity",
+    "trust_region_sensitivity": "experiments.studies.trust_region_sensitivity",
     "bbob": "experiments.studies.bbob",
     "linear_policies": "experiments.studies.linear_policies",
 }

@@ -30,11 +30,20 @@ to ``tensorboard_log``) and into `history`:
 | ``policy/mixture_weight`` | the mixture's $\alpha$, mean over the states where it acts |
 | ``policy/inverse_temperature`` | the tempered projection's $s$, likewise |
 | ``policy/kl_old_new`` | mean $\mathrm{KL}(\pi_{old}\|\pi_{new})$ of the iteration's update (1) |
+| ``policy/kl_next_mean``, ``_p99``, ``_max`` | how far the acting policy moved per state (2) |
 
 (1) Between the policy before and after the update trained on the iteration's rollout, on
 that rollout's states; the mean of SB3's ``kl_divergence``, the quantity TRPO bounds by
 ``target_kl``: per state and action dimension for Gaussians and Bernoulli bits, per state
 (summed over the factors) for ``MultiDiscrete``.
+
+(2) $\mathrm{KL}(\pi_k(\cdot|s)\|\pi_{k-1}(\cdot|s))$ of the whole action distribution,
+between the policy that collected this rollout and the one that collected the last, on this
+rollout's states, which the last update did not see: the mean, 99th percentile and maximum
+over the states. It is what a per-state trust region such as
+[`PPOProj`][rl.ppo_proj.PPOProj]'s bounds, measured the same way for every algorithm (in
+float64; a copy of the policy is kept between rollouts). Empty in the first iteration and for
+distributions other than Gaussian, categorical and Bernoulli ones.
 
 Everything else is computed on the states of the rollout, the same way for PPO and TRPO.
 
@@ -190,8 +199,14 @@ _LOGGED = (
     "logit_spread",
     "mixture_weight",
     "inverse_temperature",
+    "kl_next_mean",
+    "kl_next_p99",
+    "kl_next_max",
 )
 """History entries that also go to SB3's logger as ``policy/<key>``."""
+
+
+_DRIFT = ("kl_next_mean", "kl_next_p99", "kl_next_max")
 
 
 def _projection_diagnostics(stats: dict[str, th.Tensor], active: th.Tensor | None) -> dict:
@@ -230,6 +245,7 @@ class EntropyMetricsCallback(BaseCallback):
         self._old_obs: th.Tensor | None = None
         self._old_dist: Any = None
         self._returns: list[float] = []
+        self._previous_policy: Any = None
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
@@ -292,6 +308,7 @@ class EntropyMetricsCallback(BaseCallback):
             "kl_old_new": None,
         }
         entry.update(_projection_diagnostics(stats, mask))
+        entry.update(self._drift(obs, self._old_dist))
         self.history.append(entry)
         for key in _LOGGED:
             if entry.get(key) is not None:
@@ -299,6 +316,31 @@ class EntropyMetricsCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         self.end_update()
+
+    def _drift(self, obs: Any, dist: Any) -> dict[str, float | None]:
+        """``kl_next_*`` (see the module docstring) of the policy that collected this rollout,
+        whose distribution on its states is ``dist``; keeps a copy of that policy for the next
+        rollout."""
+        from rl.trust_region import family_of
+
+        previous, self._previous_policy = self._previous_policy, copy.deepcopy(self.model.policy)
+        out: dict[str, float | None] = dict.fromkeys(_DRIFT, None)
+        try:
+            family = family_of(dist)
+        except ValueError:
+            return out
+        if previous is None:
+            return out
+        with th.no_grad():
+            now = tuple(p.double() for p in family.params(dist))
+            before = tuple(p.double() for p in family.params(previous.get_distribution(obs)))
+            kl = family.kl(now, before)
+        out.update(
+            kl_next_mean=float(kl.mean()),
+            kl_next_p99=float(th.quantile(kl, 0.99)),
+            kl_next_max=float(kl.max()),
+        )
+        return out
 
 
 class EntropyScheduleCallback(EntropyMetricsCallback):

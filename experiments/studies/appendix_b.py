@@ -307,6 +307,9 @@ _HISTORY_KEYS = (
     "min_entropy",
     "active_fraction",
     "kl_old_new",
+    "kl_next_mean",
+    "kl_next_p99",
+    "kl_next_max",
 )
 
 
