@@ -42,8 +42,9 @@ between the policy that collected this rollout and the one that collected the la
 rollout's states, which the last update did not see: the mean, 99th percentile and maximum
 over the states. It is what a per-state trust region such as
 [`PPOProj`][rl.ppo_proj.PPOProj]'s bounds, measured the same way for every algorithm (in
-float64; a copy of the policy is kept between rollouts). Empty in the first iteration and for
-distributions other than Gaussian, categorical and Bernoulli ones.
+float64; a copy of the policy is kept between rollouts, also from one ``learn`` call of the same
+model to the next). Empty in a model's first iteration (and the first after it is loaded from a
+file) and for distributions other than Gaussian, categorical and Bernoulli ones.
 
 Everything else is computed on the states of the rollout, the same way for PPO and TRPO.
 
@@ -65,6 +66,7 @@ from __future__ import annotations
 
 import copy
 import math
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -208,6 +210,10 @@ _LOGGED = (
 
 _DRIFT = ("kl_next_mean", "kl_next_p99", "kl_next_max")
 
+_ACTING_POLICIES: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
+"""Model -> a copy of the policy that collected its last rollout (for ``kl_next_*``): kept
+beside the model, not in it, so that it outlives a callback but is never saved with it."""
+
 
 def _projection_diagnostics(stats: dict[str, th.Tensor], active: th.Tensor | None) -> dict:
     """Means of a soft-max policy's diagnostics over the rollout's states: the logit spread over
@@ -245,7 +251,6 @@ class EntropyMetricsCallback(BaseCallback):
         self._old_obs: th.Tensor | None = None
         self._old_dist: Any = None
         self._returns: list[float] = []
-        self._previous_policy: Any = None
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
@@ -323,7 +328,8 @@ class EntropyMetricsCallback(BaseCallback):
         rollout."""
         from rl.trust_region import family_of
 
-        previous, self._previous_policy = self._previous_policy, copy.deepcopy(self.model.policy)
+        previous = _ACTING_POLICIES.get(self.model)
+        _ACTING_POLICIES[self.model] = copy.deepcopy(self.model.policy)
         out: dict[str, float | None] = dict.fromkeys(_DRIFT, None)
         try:
             family = family_of(dist)

@@ -80,6 +80,7 @@ from experiments.studies.sb3_variants import (
     final_value,
     history_lists,
     make_variant,
+    ppo_proj_kl_bound,
     train_run,
     variant,
     variant_kwargs,
@@ -471,21 +472,11 @@ def _bound_gap_text(envs: list[str], algos: list[str], by_key: _ByKey) -> str:
     ) + markdown_table(["entropy - bound (step)", *envs], gap_rows)
 
 
-def _kl_bound(cfg: Config) -> float:
-    """``PPO-Proj``'s ``kl_bound``: the config's, else `PPOProj`'s default."""
-    import inspect
-
-    from rl.ppo_proj import PPOProj
-
-    default = inspect.signature(PPOProj.__init__).parameters["kl_bound"].default
-    return float(cfg.ppo_proj.get("kl_bound", default))
-
-
 def _trust_region_text(cfg: Config, envs: list[str], algos: list[str], by_key: _ByKey) -> str:
     """How far the acting policy of ``PPO-Proj`` moved, per iteration, on the states of the next
     rollout (which its update did not see): the worst iteration of each run, as multiples of
     the bound (empty without a trust-region variant)."""
-    eps = _kl_bound(cfg)
+    eps = ppo_proj_kl_bound(cfg.ppo_proj)
     rows = []
     for algo in [a for a in algos if variant(a).trust_region]:
         for key, label in [

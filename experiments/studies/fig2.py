@@ -55,10 +55,13 @@ from experiments.studies.plotting import (
 )
 from experiments.studies.sb3_variants import (
     ALGOS,
+    VARIANT_NAMES,
     check_base_kwargs,
+    drift_rows,
     final_value,
     history_lists,
     make_variant,
+    ppo_proj_kl_bound,
     train_variant,
     variant,
     variant_kwargs,
@@ -82,7 +85,10 @@ class Config:
     """Settings of the Fig. 2 experiment.
 
     Attributes:
-        algos: variants to run, a subset of `ALGOS`.
+        algos: variants to run, a subset of
+            [`VARIANT_NAMES`][experiments.studies.sb3_variants.VARIANT_NAMES] (default: the
+            paper's five, `ALGOS`); ``PPO-Proj`` runs once per projection, as the ``-Inq``
+            variants.
         seeds: one run per (algo, projection, seed).
         n_bits: BitFlip's number of bits (and actions), in [1, 20].
         max_steps: BitFlip's episode length, >= 1.
@@ -118,9 +124,11 @@ class Config:
     bootstrap_reps: int = 2000
 
     def __post_init__(self) -> None:
-        unknown = [a for a in self.algos if a not in ALGOS]
+        unknown = [a for a in self.algos if a not in VARIANT_NAMES]
         if not self.algos or unknown:
-            raise ValueError(f"algos must be a non-empty subset of {list(ALGOS)}, got {self.algos}")
+            raise ValueError(
+                f"algos must be a non-empty subset of {list(VARIANT_NAMES)}, got {self.algos}"
+            )
         if not self.seeds:
             raise ValueError("seeds must not be empty")
         if not 1 <= self.n_bits <= 20:
@@ -263,6 +271,9 @@ _HISTORY_KEYS = (
     "mixture_weight",
     "inverse_temperature",
     "kl_old_new",
+    "kl_next_mean",
+    "kl_next_p99",
+    "kl_next_max",
 )
 
 
@@ -281,7 +292,9 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
         ``entropy_unprojected`` (mean and ``_min`` over the rollout's states), ``min_entropy``
         (NaN for unconstrained variants), ``active_fraction``, ``logit_spread``,
         ``mixture_weight`` / ``inverse_temperature`` (where the projection acts), ``kl_old_new``,
-        plus ``final_return``, ``optimal_return`` and ``steps_per_s``.
+        ``kl_next_mean`` / ``_p99`` / ``_max`` (how far the acting policy moved per state, see
+        [`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallback]), plus ``final_return``,
+        ``optimal_return`` and ``steps_per_s``.
     """
     from rl.envs.bitflip import optimal_return
 
@@ -328,15 +341,21 @@ def _by_variant(cfg: Config, results: dict[str, dict]) -> dict[str, list[dict]]:
 
 def claims(cfg: Config, by_variant: dict[str, list[dict]]) -> list:
     """For every ``-Inq`` variant and projection: does it improve on its base algorithm
-    (``TRPO-Inq (p)`` vs ``TRPO``, ``PPO-Inq (p)`` vs ``PPO``)? Probability of improvement of
-    the final return over seeds, with its stratified-bootstrap interval."""
+    (``TRPO-Inq (p)`` vs ``TRPO``, ``PPO-Inq (p)`` vs ``PPO``; ``PPO-Proj (p)`` also vs
+    ``PPO-Inq (p)``)? Probability of improvement of the final return over seeds, with its
+    stratified-bootstrap interval."""
     from experiments.studies.statistics import compare
 
+    def label(algo: str, p: str) -> str:
+        return variant_name(algo, p if variant(algo).bounded else None)
+
     pairs = [
-        (variant_name(algo, p), variant(algo).baseline)
+        (variant_name(algo, p), label(base, p))
         for algo in cfg.algos
         if variant(algo).bounded
         for p in cfg.projections
+        for base in variant(algo).baselines
+        if base in cfg.algos
     ]
     scores = {k: [[r["final_return"] for r in v]] for k, v in by_variant.items()}
     return compare(scores, pairs, reps=cfg.bootstrap_reps)
@@ -388,6 +407,24 @@ def _diagnostics_text(by_variant: dict[str, list[dict]]) -> str:
     return (
         "\nWhat the projection did (medians over seeds of the rollout's means; r is the "
         "soft-max before the projection):\n\n" + markdown_table(headers, rows)
+    )
+
+
+def _drift_text(cfg: Config, by_variant: dict[str, list[dict]]) -> str:
+    """How far the acting policy moved per iteration on the next rollout's states, as
+    multiples of ``PPO-Proj``'s ``kl_bound`` (empty without a ``PPO-Proj`` run, or for records
+    without the measure)."""
+    if not any(variant(a).trust_region for a in cfg.algos):
+        return ""
+    eps = ppo_proj_kl_bound({})
+    rows = drift_rows(by_variant, eps)
+    if not rows:
+        return ""
+    return (
+        "\nPer-state KL(pi_k || pi_k-1) between the policies that collected two consecutive "
+        "rollouts, on the later rollout's states (not trained on), in each run's worst "
+        f"iteration, as multiples of PPO-Proj's eps = {eps:g}; one figure per seed:\n\n"
+        + markdown_table(["variant", "mean", "99th percentile", "max"], rows)
     )
 
 
@@ -495,6 +532,7 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     _figure(cfg, by_variant, outdir / "fig2.png")
     text = _returns_table(cfg, by_variant, outdir / "fig2.md")
     text += _diagnostics_text(by_variant)
+    text += _drift_text(cfg, by_variant)
     text += _claims_text(cfg, by_variant, outdir / "fig2_claims.png")
     write_text(outdir / "fig2.md", text)
     print(text)

@@ -31,6 +31,10 @@ __all__ = [
     "CHECKPOINT_ITERATIONS",
     "VARIANTS",
     "VARIANT_NAMES",
+    "DRIFT_KEYS",
+    "drift_rows",
+    "ppo_proj_kl_bound",
+    "worst_iteration",
     "TrainedRun",
     "Variant",
     "check_base_kwargs",
@@ -436,3 +440,39 @@ def final_value(curve: list[float], window: int) -> float:
     """Mean of the last ``window`` finite values of a per-iteration curve (NaN if none)."""
     tail = [v for v in curve[-window:] if not math.isnan(v)]
     return sum(tail) / len(tail) if tail else math.nan
+
+
+DRIFT_KEYS: tuple[str, ...] = ("kl_next_mean", "kl_next_p99", "kl_next_max")
+"""Per-iteration record lists of how far the acting policy moved per state (see
+[`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallback]): mean, 99th percentile, max."""
+
+
+def ppo_proj_kl_bound(proj_kwargs: dict[str, Any]) -> float:
+    """``PPO-Proj``'s ``kl_bound`` with these extra keyword arguments: theirs, else
+    [`PPOProj`][rl.ppo_proj.PPOProj]'s default."""
+    from rl.ppo_proj import PPOProj
+
+    default = inspect.signature(PPOProj.__init__).parameters["kl_bound"].default
+    return float(proj_kwargs.get("kl_bound", default))
+
+
+def worst_iteration(results: list[dict[str, Any]], key: str, scale: float = 1.0) -> list[float]:
+    """Per run, the largest finite value of its per-iteration list ``key``, over ``scale``
+    (NaN for a run without one)."""
+    out = []
+    for r in results:
+        values = [v for v in r.get(key, []) if not math.isnan(v)]
+        out.append(max(values) / scale if values else math.nan)
+    return out
+
+
+def drift_rows(groups: dict[str, list[dict[str, Any]]], eps: float) -> list[list[str]]:
+    """Rows ``[label, mean, 99th percentile, max]`` of a drift table: for each group of runs,
+    each run's worst iteration of the `DRIFT_KEYS` as multiples of ``eps``, joined per seed
+    (``0.41 / 0.52 / 0.38``); groups whose runs have no drift record are left out."""
+    rows = []
+    for label, results in groups.items():
+        cells = [worst_iteration(results, key, eps) for key in DRIFT_KEYS]
+        if results and not all(math.isnan(v) for v in cells[-1]):
+            rows.append([label, *(" / ".join(f"{v:.2f}" for v in c) for c in cells)])
+    return rows

@@ -25,7 +25,6 @@ same way for both by [`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallb
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,13 @@ import numpy as np
 from experiments.runner import Run
 from experiments.studies import appendix_b
 from experiments.studies.plotting import markdown_table, save_figure, write_text
-from experiments.studies.sb3_variants import VARIANT_NAMES, variant
+from experiments.studies.sb3_variants import (
+    VARIANT_NAMES,
+    drift_rows,
+    ppo_proj_kl_bound,
+    variant,
+    worst_iteration,
+)
 
 __all__ = ["Config", "report", "run", "runs"]
 
@@ -174,10 +179,6 @@ def _finals(group: _Cells, cell: tuple[float, int], env: str, algo: str) -> list
     return [r["final_return"] for r in group.get((*cell, env, algo), [])]
 
 
-def _kl_bound(cfg: Config) -> float:
-    return appendix_b._kl_bound(sub_config(cfg, cfg.cells[0]))
-
-
 def _returns_text(cfg: Config, group: _Cells, env: str, cells: list[tuple[float, int]]) -> str:
     from experiments.studies.statistics import compare, interquartile_means
 
@@ -233,33 +234,19 @@ def _probability(
     return f"{c.probability:.2f} [{c.low:.2f}, {c.high:.2f}]"
 
 
-def _worst(results: list[dict], key: str, eps: float) -> list[float]:
-    """Per run, the worst iteration's ``key`` (a per-iteration list) over ``eps``."""
-    out = []
-    for r in results:
-        values = [v for v in r.get(key, []) if not math.isnan(v)]
-        out.append(max(values) / eps if values else math.nan)
-    return out
-
-
 def _drift_text(cfg: Config, group: _Cells, env: str, cells: list[tuple[float, int]]) -> str:
-    eps = _kl_bound(cfg)
-    rows = []
-    for cell in cells:
-        for algo in cfg.algos:
-            results = group.get((*cell, env, algo), [])
-            if not results:
-                continue
-            row = [_cell_label(cfg, cell), algo]
-            for key in ("kl_next_mean", "kl_next_p99", "kl_next_max"):
-                row.append(" / ".join(f"{w:.2f}" for w in _worst(results, key, eps)))
-            rows.append(row)
+    eps = ppo_proj_kl_bound(cfg.ppo_proj)
+    groups = {
+        f"{_cell_label(cfg, cell)}: {algo}": group.get((*cell, env, algo), [])
+        for cell in cells
+        for algo in cfg.algos
+    }
     return (
         f"\n### {env}: how far the acting policy moved per iteration\n\n"
         "Per-state KL(pi_k || pi_k-1) between the policies that collected two consecutive "
         "rollouts, on the later rollout's states (not trained on), in each run's worst "
         f"iteration, as multiples of PPO-Proj's eps = {eps:g}; one figure per seed.\n\n"
-        + markdown_table(["cell", "algo", "mean", "99th percentile", "max"], rows)
+        + markdown_table(["cell: algo", "mean", "99th percentile", "max"], drift_rows(groups, eps))
     )
 
 
@@ -270,7 +257,7 @@ def _figure(cfg: Config, group: _Cells, cells: list[tuple[float, int]], path: Pa
 
     from experiments.studies.statistics import interquartile_means
 
-    eps = _kl_bound(cfg)
+    eps = ppo_proj_kl_bound(cfg.ppo_proj)
     colors = {a: f"C{i}" for i, a in enumerate(VARIANT_NAMES)}
     fig = Figure(figsize=(4.5 * len(cfg.envs), 6.5), layout="constrained")
     axes = fig.subplots(2, len(cfg.envs), squeeze=False)
@@ -289,7 +276,7 @@ def _figure(cfg: Config, group: _Cells, cells: list[tuple[float, int]], path: Pa
                     shift[k], p, yerr=[[p - lo], [hi - p]], fmt="o", color=colors[algo], capsize=3
                 )
                 top.scatter([shift[k]] * len(finals), finals, s=8, color=colors[algo], alpha=0.4)
-                worst = _worst(group.get((*cell, env, algo), []), "kl_next_max", eps)
+                worst = worst_iteration(group.get((*cell, env, algo), []), "kl_next_max", eps)
                 bottom.scatter([shift[k]] * len(worst), worst, s=14, color=colors[algo])
             top.plot([], [], "o", color=colors[algo], label=algo)
         bottom.axhline(1.0, color="k", lw=0.8, ls="--")
@@ -328,4 +315,3 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     _figure(cfg, group, cells, outdir / "trust_region_sensitivity.png")
     write_text(outdir / "trust_region_sensitivity.md", text)
     print(text)
-

@@ -458,3 +458,62 @@ def test_user_callbacks_of_every_form_run_after_the_schedule():
         model.learn(128, callback=callback)
         assert bounds == pytest.approx(expected_bounds) and len(calls) == expected_calls
         assert [h["min_entropy"] for h in model.entropy_history] == pytest.approx([0.69, 0.6])
+
+
+class PolicySnapshots(BaseCallback):
+    """After every rollout: a copy of the policy that collected it and the rollout's states."""
+
+    def __init__(self):
+        super().__init__()
+        self.policies, self.obs = [], []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.policies.append(copy.deepcopy(self.model.policy))
+        self.obs.append(rollout_obs(self.model))
+
+
+def _torch_dist(policy, obs):
+    with torch.no_grad():
+        inner = policy.get_distribution(obs).distribution
+    if isinstance(inner, torch.distributions.Normal):
+        return torch.distributions.Independent(
+            torch.distributions.Normal(inner.loc.double(), inner.scale.double()), 1
+        )
+    return torch.distributions.Categorical(logits=inner.logits.double())
+
+
+@pytest.mark.parametrize(
+    ("make", "env"),
+    [(PPO, "Pendulum-v1"), (PPOInq, "CartPole-v1"), (TRPO, "Pendulum-v1")],
+)
+def test_drift_is_the_per_state_kl_between_consecutive_acting_policies(make, env):
+    """kl_next_* against torch.distributions on copies of the policies, every iteration."""
+    metrics, snaps = EntropyMetricsCallback(), PolicySnapshots()
+    model = make("MlpPolicy", env, n_steps=128, batch_size=64, seed=0, learning_rate=3e-3)
+    model.learn(128 * 4, callback=[snaps, metrics] if make is not PPOInq else snaps)
+    history = model.entropy_history if make is PPOInq else metrics.history
+    assert len(history) == 4
+    assert history[0]["kl_next_max"] is None
+    for k in range(1, 4):
+        obs = snaps.obs[k]
+        kl = torch.distributions.kl_divergence(
+            _torch_dist(snaps.policies[k], obs), _torch_dist(snaps.policies[k - 1], obs)
+        )
+        assert kl.max() > 0
+        # the callback reads the categorical's float32 log-probabilities, this test its logits:
+        # they agree to float32 rounding of probabilities of order 1
+        tol = {"rel": 1e-6, "abs": 1e-6}
+        assert history[k]["kl_next_max"] == pytest.approx(float(kl.max()), **tol)
+        assert history[k]["kl_next_mean"] == pytest.approx(float(kl.mean()), **tol)
+        assert history[k]["kl_next_p99"] == pytest.approx(float(kl.quantile(0.99)), **tol)
+
+
+def test_drift_agrees_with_ppo_proj_own_measure():
+    model = rl.PPOProj("MlpPolicy", "Pendulum-v1", n_steps=128, batch_size=64, seed=0)
+    model.learn(128 * 3)
+    for entry, tr in zip(model.entropy_history[1:], model.trust_region_history[1:], strict=True):
+        for key in ("kl_next_mean", "kl_next_p99", "kl_next_max"):
+            assert entry[key] == pytest.approx(tr[key], rel=1e-9)

@@ -124,3 +124,22 @@ def test_report_with_partial_results(tmp_path, capsys):
     # both runs above every PPO run, which two runs cannot make a verdict of
     assert cells[2:] == ["2", "1.00 [1.00, 1.00]", "too few runs (2 < 3)"]
     assert (tmp_path / "fig2.png").exists() and (tmp_path / "fig2_claims.png").exists()
+
+
+def test_ppo_proj_is_judged_against_ppo_and_ppo_inq_and_reports_its_drift():
+    cfg = fig2.Config(algos=["PPO", "PPO-Inq", "PPO-Proj"], projections=["tempered"], seeds=[0])
+    ids = [r.id for r in fig2.runs(cfg)]
+    assert "algo=PPO-Proj,projection=tempered,seed=0" in ids
+    by_variant = {
+        label: [{"final_return": 10.0 + i, "kl_next_max": [math.nan, 0.03 * (1 + i)]}]
+        for i, label in enumerate(["PPO", "PPO-Inq (tempered)", "PPO-Proj (tempered)"])
+    }
+    pairs = {(c.x, c.y) for c in fig2.claims(cfg, by_variant)}
+    assert pairs == {
+        ("PPO-Inq (tempered)", "PPO"),
+        ("PPO-Proj (tempered)", "PPO"),
+        ("PPO-Proj (tempered)", "PPO-Inq (tempered)"),
+    }
+    text = fig2._drift_text(cfg, by_variant)
+    assert "| PPO-Proj (tempered) |" in text and "| 3.00 " in text
+    assert fig2._drift_text(fig2.Config(seeds=[0]), by_variant) == ""  # no PPO-Proj: no table
