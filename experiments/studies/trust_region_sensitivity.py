@@ -7,7 +7,7 @@ move far from the one that collected the data. [`PPOProj`][rl.ppo_proj.PPOProj] 
 $\mathrm{KL}(\pi_{new}(\cdot|s)\|\pi_{old}(\cdot|s)) \le \epsilon$ in every state (Sec. 3 of
 Akrour, Peters and Neumann, "Constraint-Space Projection Direct Policy Search", and TRPL's
 loss). This study trains both, with the Appendix B setting
-([`appendix_b`][experiments.studies.appendix_b]: rl-zoo3's MuJoCo PPO hyper-parameters,
+(``experiments.studies.appendix_b``: rl-zoo3's MuJoCo PPO hyper-parameters,
 ``VecNormalize``, the ``-Inq`` entropy schedule for PPO-Proj), in a grid of cells, each a
 learning-rate scale (times the base ``learning_rate``) and a number of epochs per rollout, and
 asks: does PPO degrade where PPO-Proj does not?
