@@ -23,15 +23,31 @@ from ._validation import as_bound, check_finite_bound, check_log_std, rounding_s
 from .gaussian import gaussian_entropy, gaussian_entropy_diag, gaussian_entropy_log_std
 
 
-def entropy_shift(lam: Tensor, min_entropy: float | Tensor, equality: bool = False) -> Tensor:
+def entropy_shift(
+    lam: Tensor,
+    min_entropy: float | Tensor,
+    equality: bool = False,
+    max_entropy: float | Tensor | None = None,
+) -> Tensor:
     r"""The shift $s$ added to every $\lambda_i$ by Prop. 1 or 2, ``[...]``.
+
+    With ``max_entropy`` $c_+ \ge c$ it is the two-sided form of Prop. 2,
+    $s = (\mathrm{clip}(\mathcal H(\lambda), c, c_+) - \mathcal H(\lambda))/d$: the entropy
+    lands in $[c, c_+]$ and is kept where it already lies there ($c_+ = c$ is Prop. 1).
 
     Args:
         lam: log-diagonal $\lambda$ ``[..., d]``.
         min_entropy: the target c (float or tensor broadcasting with ``lam[..., 0]``).
         equality: Prop. 1 ($s = -h/d$) if True, else Prop. 2 ($s = \max(0,-h)/d$).
+        max_entropy: the upper end $c_+$ of a two-sided bound (None: no upper end); not
+            together with ``equality``.
     """
     h = gaussian_entropy_log_std(lam) - as_bound(min_entropy, lam)
+    if max_entropy is not None:
+        if equality:
+            raise ValueError("max_entropy must be None when equality=True")
+        width = as_bound(max_entropy, lam) - as_bound(min_entropy, lam)
+        return (torch.minimum(torch.relu(h), width) - h) / lam.shape[-1]
     return (-h if equality else torch.relu(-h)) / lam.shape[-1]
 
 
@@ -39,6 +55,15 @@ def entropy_loss_shift(lam: Tensor, q_log_std: Tensor, beta: float | Tensor) -> 
     r"""Prop. 2's shift for the bound of Eq. 3, $\mathcal H(\pi) \ge \mathcal H(q) - \beta$,
     with q's log-std (or the log of its Cholesky diagonal) ``q_log_std [..., d]``; ``[...]``."""
     return entropy_shift(lam, gaussian_entropy_log_std(q_log_std) - beta)
+
+
+def entropy_band_shift(lam: Tensor, q_log_std: Tensor, low: Tensor, high: Tensor) -> Tensor:
+    r"""The two-sided shift of `entropy_shift()` for $\mathcal H(q) - \mathcal H(\pi) \in
+    [\text{low}, \text{high}]$ (the entropy change of the level-set KL step,
+    [`entropy_band_kl_projection()`][projection_layers.functional.entropy_band_kl_projection]);
+    ``[...]``."""
+    h_q = gaussian_entropy_log_std(q_log_std)
+    return entropy_shift(lam, h_q - high, max_entropy=h_q - low)
 
 
 def projected_log_std(lam: Tensor, min_entropy: float | Tensor, equality: bool = False) -> Tensor:

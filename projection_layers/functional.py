@@ -26,7 +26,15 @@ from .gaussian import (
     kl_parts_diag,
     kl_parts_log_std,
 )
-from .kl import entropy_kl_inverse, entropy_kl_projection, kl_feasible, kl_projection
+from .kl import (
+    entropy_band_kl_projection,
+    entropy_change_limits,
+    entropy_kl_inverse,
+    entropy_kl_projection,
+    kl_feasible,
+    kl_projection,
+    scale_kl,
+)
 from .softmax import (
     DEFAULT_METHOD,
     METHODS,
@@ -57,6 +65,8 @@ __all__ = [
     "bernoulli_projected_logits",
     "bernoulli_temperature",
     "LOG_2PI_E",
+    "entropy_band_kl_projection",
+    "entropy_change_limits",
     "entropy_feasible",
     "entropy_kl_inverse",
     "entropy_kl_projection",
@@ -75,6 +85,7 @@ __all__ = [
     "kl_parts_diag",
     "kl_parts_log_std",
     "kl_projection",
+    "scale_kl",
     "softmax_entropy",
     "softmax_entropy_feasible",
     "softmax_entropy_kl_feasible",

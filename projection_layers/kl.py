@@ -111,6 +111,7 @@ from torch import Tensor
 
 from ._numerics import bracketed_newton, log_floor, logaddexp, newton_steps, on_rows
 from ._validation import (
+    _can_inspect,
     as_bound,
     check_cholesky_diagonal,
     check_eps_beta,
@@ -123,7 +124,7 @@ from ._validation import (
     resolution,
     rounding_slack,
 )
-from .entropy import entropy_loss_shift
+from .entropy import entropy_band_shift, entropy_loss_shift
 from .gaussian import (
     cov_parts_log_std,
     kl_parts_log_std,
@@ -557,6 +558,166 @@ def entropy_kl_projection(
     _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
     eps_t, beta_t = as_bound(eps, q_mean), as_bound(beta, q_mean)
     return _project(mean_param, tril_param, q_mean, q_scale_tril, eps_t, beta_t, exact)
+
+
+def scale_kl(entropy_loss: float | Tensor, d: int) -> float | Tensor:
+    r"""$c_\Delta = \mathrm{KL}(\mathcal N(\mu_q, s^2\Sigma_q)\|q)
+    = \tfrac d2(s^2 - 1) + \Delta$ with $s = e^{-\Delta/d}$: the KL of the pure rescaling of
+    q that changes its entropy by $-\Delta$ (``entropy_loss`` $\Delta = \mathcal H(q) -
+    \mathcal H(\pi)$), the least KL of any Gaussian with that entropy (AM-GM on the eigenvalues
+    of $\Sigma_q^{-1}\Sigma$). Convex in $\Delta$, 0 at 0, $\approx\Delta^2/d$ near it."""
+    if isinstance(entropy_loss, Tensor):
+        return 0.5 * d * torch.expm1(-2.0 * entropy_loss / d) + entropy_loss
+    return 0.5 * d * math.expm1(-2.0 * entropy_loss / d) + entropy_loss
+
+
+def entropy_change_limits(kl: float, d: int) -> tuple[float, float]:
+    r"""The entropy losses $\Delta_- < 0 < \Delta_+$ with `scale_kl()` $= $ ``kl``: the
+    widest entropy change that a Gaussian within $\mathrm{KL} \le$ ``kl`` of q can have.
+
+    The KL step of `entropy_band_kl_projection()` needs $c_\Delta < \epsilon$ at both ends
+    of its band; a band inside $[\Delta_-, \Delta_+]$ of ``kl`` $= \kappa\epsilon$,
+    $\kappa < 1$, leaves $(1-\kappa)\epsilon$ for the mean and the shape.
+
+    Args:
+        kl: the KL budget, ``(0, inf)``.
+        d: the dimension, ``>= 1``.
+
+    Returns:
+        ``(Delta_minus, Delta_plus)`` (bisection to float64 rounding).
+    """
+    check_positive("kl", kl)
+    if isinstance(d, bool) or not isinstance(d, int) or d < 1:
+        raise ValueError(f"d must be an int >= 1, got {d!r}")
+
+    def root(lo: float, hi: float) -> float:  # scale_kl - kl changes sign on [lo, hi]
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            if (scale_kl(mid, d) > kl) == (scale_kl(lo, d) > kl):
+                lo = mid
+            else:
+                hi = mid
+        return lo if scale_kl(lo, d) <= kl else hi
+
+    # the loss side grows linearly (c ~ Delta for large Delta), the gain side exponentially
+    return root(-(kl + 1.0) * d, 0.0), root(0.0, 2.0 * kl + d)
+
+
+def _dampen_level_set(
+    mean: Tensor,
+    scale_tril: Tensor,
+    log_diag: Tensor,
+    q_mean: Tensor,
+    q_scale_tril: Tensor,
+    eps: Tensor,
+) -> tuple[Tensor, Tensor]:
+    r"""The KL step that keeps the entropy (full covariances); returns ``(mean, scale_tril)``.
+
+    In q's whitened coordinates, with $M = A_q^{-1}A$ and the entropy loss $\Delta = e$ of
+    the input, the covariance is interpolated towards the rescaled q,
+    $\Sigma' = (1-\eta)s^2I + \eta MM^T$ ($s = e^{-\Delta/d}$, the least-KL covariance of
+    entropy loss $\Delta$), then scaled back onto the entropy level, $\Sigma'' = c^2\Sigma'$
+    with $c^{2d}|\Sigma'| = s^{2d}$ ($c \le 1$: $\log|\cdot|$ is concave). On the level
+    set $\mathrm{KL} = m + \tfrac12(\operatorname{tr}\Sigma - d) + \Delta$ is linear in
+    $\operatorname{tr}\Sigma$, so $r'' + e'' \le (1-\eta)c_\Delta + \eta(r + e)$
+    (`scale_kl()` $c_\Delta$). The paper's share of the budget, with the shape part
+    $\tilde r = r + e - c_\Delta \ge 0$ in place of r, is
+    $\eta = (\epsilon - c_\Delta)/(m + \tilde r)$; then $t_1 = \epsilon - r'' - e'' \ge
+    \eta m \ge 0$ and the mean step of `_shrink_mean()` ends at $\mathrm{KL} \le
+    \epsilon$. Needs $c_\Delta < \epsilon$.
+    """
+    d = mean.shape[-1]
+    batch, q_tril, rel, m_wide, r, e = whitened_kl_parts(
+        mean, scale_tril, log_diag, q_mean, q_scale_tril
+    )
+    m = m_wide.to(r.dtype)
+    c_ref = scale_kl(e, d)
+    active = (m + r + e) > eps
+    denom = torch.where(active, m + r + e - c_ref, torch.ones_like(m))
+    eta = torch.where(active, (eps - c_ref) / denom, torch.full_like(m, 0.5)).clamp(0.0, 1.0)
+    log_s = -e / d
+    sqrt_gamma = torch.exp(log_s) * torch.sqrt(1.0 - eta)
+    inner = _chol_of_mixture(rel, sqrt_gamma, torch.sqrt(eta))
+    log_inner = torch.diagonal(inner, dim1=-2, dim2=-1).abs().log()
+    # back onto the entropy level: sum_i log inner_ii = -e = d log s
+    shrink = log_s - log_inner.mean(-1)
+    inner = inner * torch.exp(shrink)[..., None, None]
+    cov_kl = 0.5 * (inner.square().sum((-2, -1)) - d) + e
+    new_tril = torch.where(active[..., None, None], q_tril @ inner, scale_tril.expand(*batch, d, d))
+    move = active & (m > eps - cov_kl)
+    diff = (mean.to(m_wide.dtype) - q_mean.to(m_wide.dtype)).expand(*batch, d)
+    return _shrink_mean(q_mean, diff, m_wide, cov_kl, eps, move), new_tril
+
+
+def entropy_band_kl_projection(
+    mean_param: Tensor,
+    tril_param: Tensor,
+    q_mean: Tensor,
+    q_scale_tril: Tensor,
+    eps: float | Tensor,
+    low: float | Tensor,
+    high: float | Tensor,
+) -> tuple[Tensor, Tensor]:
+    r"""KL bound and a two-sided entropy bound: $\mathrm{KL}(\pi\|q) \le \epsilon$ (Eq. 2)
+    and $\text{low} \le \mathcal H(q) - \mathcal H(\pi) \le \text{high}$ (Eq. 3 from both
+    sides; ``low == high`` is an entropy equality, Prop. 1), full covariances.
+
+    The two-sided form of Prop. 2 (`entropy_shift()` with ``max_entropy``) puts the entropy
+    loss $\Delta$ into the band, then the KL step moves within the entropy level set
+    (`_dampen_level_set()`): the covariance is interpolated towards the rescaled q
+    $s^2\Sigma_q$, $s = e^{-\Delta/d}$, instead of q, and rescaled back onto the level, so
+    the entropy of the output is exactly that of the entropy step (the closed form of Sec. 3
+    interpolates towards q, which keeps only the lower bound). This is the constraint set of
+    the step-size-adapted search ([`ProjectionPS`][rl.search.ProjectionPS] and
+    [`MORE`][rl.search.MORE] with ``step_size="csa"``). Inputs inside both bounds come back
+    unchanged.
+
+    Args:
+        mean_param: unconstrained mean ``[..., d]``.
+        tril_param: ``[..., d, d]`` as in `entropy_kl_projection()`.
+        q_mean: ``[..., d]``.
+        q_scale_tril: q's Cholesky factor ``[..., d, d]`` (a diagonal q, ``[..., d]``, is not
+            supported).
+        eps: the KL bound, > 0.
+        low: the least entropy loss (negative: an entropy gain), finite.
+        high: the largest entropy loss, ``>= low``; `scale_kl()` must be below eps at both
+            ends (see `entropy_change_limits()`).
+
+    Returns:
+        ``(mean, scale_tril)``.
+
+    Raises:
+        ValueError: on eps <= 0, low > high, a band end whose rescaling alone costs a KL of eps
+            or more, a diagonal q, and as `entropy_kl_projection()`.
+    """
+    check_positive("eps", eps)
+    if covariance_kind(q_mean, q_scale_tril):
+        raise ValueError(
+            "q_scale_tril must be a Cholesky factor [..., d, d]: the entropy band is not "
+            "implemented for a diagonal q"
+        )
+    _check_inputs(mean_param, tril_param, q_mean, q_scale_tril)
+    d = q_mean.shape[-1]
+    eps_t, low_t, high_t = (as_bound(v, q_mean) for v in (eps, low, high))
+    if _can_inspect(low_t) and _can_inspect(high_t):
+        if not bool((torch.isfinite(low_t) & torch.isfinite(high_t)).all()):
+            raise ValueError(f"low and high must be finite, got low={low}, high={high}")
+        if not bool((low_t <= high_t).all()):
+            raise ValueError(f"low must be <= high, got low={low}, high={high}")
+        worst = torch.maximum(scale_kl(low_t, d), scale_kl(high_t, d))
+        if not bool((worst < eps_t).all()):
+            lo, hi = entropy_change_limits(float(eps_t.min()), d)
+            raise ValueError(
+                f"low and high must lie in the entropy losses ({lo:.6g}, {hi:.6g}) whose "
+                f"rescaling of q alone costs a KL below eps = {eps} at d = {d}, got low={low}, "
+                f"high={high}"
+            )
+    lam = torch.diagonal(tril_param, dim1=-2, dim2=-1)
+    q_log_diag = torch.diagonal(q_scale_tril, dim1=-2, dim2=-1).log()
+    log_diag = lam + entropy_band_shift(lam, q_log_diag, low_t, high_t).unsqueeze(-1)
+    check_log_std("tril_param", log_diag)
+    scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
+    return _dampen_level_set(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps_t)
 
 
 def kl_projection(
