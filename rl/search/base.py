@@ -249,3 +249,138 @@ def count_steps(
         return val, slope
 
     return counted, count
+
+
+def rank_utilities(returns: Tensor) -> Tensor:
+    r"""Rank-based utilities of the returns, standardized: CMA-ES's recombination weights
+    $w_{(i)} = \max\big(0, \log\tfrac{K+1}{2} - \log i\big)$ for the i-th best of K
+    samples (the best half weighted, the rest 0), tied returns sharing the mean weight of their
+    ranks, then `standardize()`'d (zero mean, unit standard deviation).
+
+    A function of the order of the returns alone, so an update that uses them in Eq. (4) is
+    invariant to every strictly increasing transform of f (as CMA-ES is).
+
+    Args:
+        returns: ``[B, K]``, higher is better.
+
+    Returns:
+        ``[B, K]`` (all 0 where the K returns are equal).
+    """
+    k = returns.shape[-1]
+    ranks = torch.arange(1, k + 1, dtype=returns.dtype)
+    weights = (math.log((k + 1) / 2.0) - torch.log(ranks)).clamp_min(0.0)
+    order = torch.argsort(returns, dim=-1, descending=True, stable=True)
+    w = torch.empty_like(returns).scatter_(-1, order, weights.expand_as(returns).contiguous())
+    # ties: the mean weight over each group of equal returns
+    same = (returns.unsqueeze(-1) == returns.unsqueeze(-2)).to(returns.dtype)
+    w = (same @ w.unsqueeze(-1)).squeeze(-1) / same.sum(-1)
+    return standardize(w)[0]
+
+
+def check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
+    """Return ``value``; raise ``ValueError`` unless it is one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+    return value
+
+
+class CumulativeStepSize:
+    r"""Cumulative step-size adaptation (CSA) of the entropy, inside the KL bound.
+
+    CMA-ES (Hansen and Ostermeier, 2001) grows its step size when successive mean steps point the
+    same way and shrinks it when they cancel, comparing the length of an evolution path with its
+    length under random selection. CAS-MORE (Hüttenrauch and Neumann, JMLR 2024) sets MORE's
+    entropy change from such a path. Here the entropy change $\Delta_t$ of update t (its
+    entropy loss $\mathcal H(q_t) - \mathcal H(\pi)$) is set from the path before the update
+    and enforced by the projection (an equality, or a band $[\Delta_t - w, \Delta_t + w]$),
+    together with $\mathrm{KL}\le\epsilon$:
+
+    * **Step.** The mean step in q's symmetric whitening,
+      $\delta_t = \Sigma_q^{-1/2}(\mu_{t+1} - \mu_t)$, has
+      $\tfrac12\|\delta_t\|^2 = m_q \le \mathrm{KL} \le \epsilon$: the KL bound, not the
+      sampling, fixes its length, at most $\sqrt{2\epsilon}$. The path is therefore normalised
+      by that length, $u_t = \delta_t/\sqrt{2\epsilon}$ ($\|u_t\| \le 1$, and $= 1$ when the
+      whole budget goes to the mean), where CMA-ES divides by the expected length of a random
+      step:
+      $p_{t+1} = (1-c)p_t + \sqrt{c(2-c)}\,u_t$.
+    * **Reference.** For uncorrelated steps of unit length
+      $\mathbb E\|p_t\|^2 = c(2-c)\sum_{j<t}(1-c)^{2j} = 1-(1-c)^{2t}$, so the ratio is
+      $\rho_t = \|p_t\|/\sqrt{1-(1-c)^{2t}}$ ($\rho = 1$ before the first step).
+    * **Entropy.** $\Delta_t = -g(\rho_t - 1)$, clipped to $[\Delta_-, \Delta_+]$ of
+      [`entropy_change_limits`][projection_layers.functional.entropy_change_limits]`(kappa eps,
+      d)`: the rescaling alone then costs at most $\kappa\epsilon$ of the KL (about
+      $\Delta^2/d$), the rest goes to the mean and the shape. Since $\Delta_t$ must be known
+      before the projection runs, it uses the path up to the previous update (a lag of one
+      update; CAS-MORE rescales after its update instead, outside its KL bound).
+
+    Args:
+        batch: number B of search distributions.
+        dim: d.
+        eps: the KL bound.
+        path: the path's learning rate $c \in (0, 1]$; None: CAS-MORE's $1/(2 + d^{0.7})$.
+        gain: $g$, entropy (nats) per unit of $\rho - 1$, ``(0, inf)``.
+        kl_share: $\kappa \in (0, 1)$.
+        band: the half-width $w \ge 0$ of the entropy band (0: an equality).
+    """
+
+    def __init__(
+        self,
+        batch: int,
+        dim: int,
+        eps: float,
+        dtype: torch.dtype,
+        *,
+        path: float | None = None,
+        gain: float = 1.0,
+        kl_share: float = 0.5,
+        band: float = 0.0,
+        normalize: str = "budget",
+    ) -> None:
+        from projection_layers.functional import entropy_change_limits
+
+        c = 1.0 / (2.0 + dim**0.7) if path is None else float(path)
+        if not 0 < c <= 1:
+            raise ValueError(f"csa_path must be in (0, 1], got {path}")
+        if not (gain > 0 and math.isfinite(gain)):
+            raise ValueError(f"csa_gain must be in (0, inf), got {gain}")
+        if not 0 < kl_share < 1:
+            raise ValueError(f"csa_kl_share must be in (0, 1), got {kl_share}")
+        if not (band >= 0 and math.isfinite(band)):
+            raise ValueError(f"csa_band must be in [0, inf), got {band}")
+        self.c, self.gain, self.kl_share, self.band = c, float(gain), float(kl_share), float(band)
+        self.eps = eps
+        self.normalize = check_choice("csa_normalize", normalize, ("budget", "direction"))
+        self.limits = entropy_change_limits(kl_share * eps, dim)
+        self.p = torch.zeros(batch, dim, dtype=dtype)
+        self.t = 0
+
+    def ratio(self) -> Tensor:
+        r"""$\rho_t$ ``[B]``."""
+        if self.t == 0:
+            return torch.ones(self.p.shape[0], dtype=self.p.dtype)
+        ref = math.sqrt(-math.expm1(2.0 * self.t * math.log1p(-self.c)))
+        return self.p.norm(dim=-1) / ref
+
+    def band_for_update(self) -> tuple[Tensor, Tensor, Tensor]:
+        r"""``(target, low, high)`` ``[B]``: $\Delta_t$ and the band the projection enforces,
+        inside $[\Delta_-, \Delta_+]$."""
+        lo, hi = self.limits
+        target = (-self.gain * (self.ratio() - 1.0)).clamp(lo, hi)
+        return target, (target - self.band).clamp_min(lo), (target + self.band).clamp_max(hi)
+
+    def step(self, q_mean: Tensor, q_tril: Tensor, new_mean: Tensor) -> None:
+        """Add the update's mean step ``q_mean -> new_mean`` (``[B, d]``) to the path."""
+        cov = q_tril @ q_tril.mT
+        vals, vecs = torch.linalg.eigh(0.5 * (cov + cov.mT))
+        diff = (vecs.mT @ (new_mean - q_mean).unsqueeze(-1)).squeeze(-1)
+        delta = vecs @ (diff / vals.clamp_min(torch.finfo(vals.dtype).tiny).sqrt()).unsqueeze(-1)
+        delta = delta.squeeze(-1)
+        if self.normalize == "budget":
+            u = delta / math.sqrt(2.0 * self.eps)
+        else:
+            length = delta.norm(dim=-1, keepdim=True)
+            u = torch.where(
+                length > 0, delta / length.clamp_min(torch.finfo(length.dtype).tiny), 0.0
+            )
+        self.p = (1.0 - self.c) * self.p + math.sqrt(self.c * (2.0 - self.c)) * u
+        self.t += 1

@@ -82,7 +82,14 @@ from torch import Tensor
 
 from projection_layers._numerics import bracketed_newton
 from projection_layers.functional import gaussian_entropy, gaussian_kl
-from rl.search.base import SearchDistribution, check_eps, count_steps, standardize
+from rl.search.base import (
+    CumulativeStepSize,
+    SearchDistribution,
+    check_choice,
+    check_eps,
+    count_steps,
+    standardize,
+)
 from rl.search.samples import whiten
 
 
@@ -222,9 +229,20 @@ def more_dual(
 
 class _Solution:
     """MORE's Gaussian (eigenbasis of R, whitened coordinates) at ``eta = eta_min + exp(-w)``,
-    with ``omega = omega*(eta)``; ``dkl_dw`` is the derivative of its KL along w."""
+    with ``omega = omega*(eta)``; ``dkl_dw`` is the derivative of its KL along w.
 
-    def __init__(self, w: Tensor, bounds: tuple[Tensor, Tensor], rt: Tensor, beta: float) -> None:
+    ``beta`` bounds the entropy loss from above; ``low`` (None: no bound) from below, which
+    makes omega a free-signed multiplier: ``log s = clip(log eta, log s(beta), log s(low))``
+    with ``log s(b) = (sum_i log a_i - 2 b)/d``."""
+
+    def __init__(
+        self,
+        w: Tensor,
+        bounds: tuple[Tensor, Tensor],
+        rt: Tensor,
+        beta: float | Tensor,
+        low: float | Tensor | None = None,
+    ) -> None:
         d = rt.shape[-1]
         eta_min, gap = bounds
         e = (-w).exp()
@@ -235,13 +253,19 @@ class _Solution:
         log_eta = torch.log(self.eta)
         use_min = log_s_min > log_eta
         log_s = torch.where(use_min, log_s_min, log_eta)
+        clamped = use_min
+        if low is not None:
+            log_s_max = (log_a.sum(-1) - 2.0 * low) / d
+            use_max = log_s_max < log_s
+            log_s = torch.where(use_max, log_s_max, log_s)
+            clamped = use_min | use_max
         s = log_s.exp()
-        self.omega = torch.where(use_min, s - self.eta, torch.zeros_like(s))
+        self.omega = torch.where(clamped, s - self.eta, torch.zeros_like(s))
         self.mu = rt / a
         self.log_var = log_s.unsqueeze(-1) - log_a
         self.var = self.log_var.exp()
         self.kl = 0.5 * (self.mu.square() + self.var - 1.0 - self.log_var).sum(-1)
-        ds = torch.where(use_min, s * (1.0 / a).sum(-1) / d, torch.ones_like(s))
+        ds = torch.where(clamped, s * (1.0 / a).sum(-1) / d, torch.ones_like(s))
         dmu = -rt / a.square()
         dvar = ds.unsqueeze(-1) / a - s.unsqueeze(-1) / a.square()
         dkl_deta = (self.mu * dmu).sum(-1) + 0.5 * ((1.0 - 1.0 / self.var) * dvar).sum(-1)
@@ -256,7 +280,13 @@ def _eta_bounds(rho: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def solve_more_dual(
-    rho: Tensor, rt: Tensor, eps: float, beta: float, tol: float = 1e-9, max_iter: int = 100
+    rho: Tensor,
+    rt: Tensor,
+    eps: float,
+    beta: float | Tensor,
+    tol: float = 1e-9,
+    max_iter: int = 100,
+    low: float | Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     r"""Solve MORE's one-dimensional dual $\tilde g(\eta)$ (module docstring) in
     $w = -\log(\eta - \eta_{\min})$.
@@ -270,7 +300,10 @@ def solve_more_dual(
         rho: eigenvalues of R ``[B, d]``.
         rt: $\tilde r = U^Tr$ ``[B, d]``.
         eps: the KL bound.
-        beta: the entropy bound (``inf``: none).
+        beta: the entropy bound (``inf``: none); a tensor ``[B]`` per element.
+        low: a lower bound on the entropy loss ``[B]`` (None: none), with ``beta`` the band of
+            the step-size-adapted MORE; `scale_kl()` of both ends must be below
+            ``eps * (1 - tol)`` (then the bracket's left end is feasible).
         tol: relative tolerance; the KL target is ``eps * (1 - tol)``, reached within
             ``0.5 * tol * eps``.
         max_iter: the most Newton/bisection iterations.
@@ -288,7 +321,7 @@ def solve_more_dual(
     bounds = _eta_bounds(rho)
 
     def fn(w: Tensor) -> tuple[Tensor, Tensor]:
-        sol = _Solution(w, bounds, rt, beta)
+        sol = _Solution(w, bounds, rt, beta, low)
         kl = sol.kl.clamp_min(torch.finfo(w.dtype).tiny)
         return torch.log(kl) - log_target, sol.dkl_dw / kl
 
@@ -325,12 +358,24 @@ class MORE(SearchDistribution):
             standardized returns), ``(0, inf)``; default ``1e-6``.
         max_iter: the most iterations of the dual solver.
         tol: relative tolerance of the dual solver; the KL target is ``eps * (1 - tol)``.
+        step_size: ``"bound"`` (default): Eq. (3) with ``beta``. ``"csa"``: CAS-MORE
+            (Hüttenrauch and Neumann, JMLR 2024) inside the KL bound: the entropy loss is set
+            by cumulative step-size adaptation
+            ([`CumulativeStepSize`][rl.search.base.CumulativeStepSize]) to $\Delta_t$ (or the
+            band $[\Delta_t - w, \Delta_t + w]$) and enforced in the dual with a free-signed
+            $\omega$: $\log(\eta+\omega) = \mathrm{clip}(\log\eta, \log s(\Delta_t + w),
+            \log s(\Delta_t - w))$, $\log s(b) = \frac1d(\sum_i\log a_i - 2b)$, so
+            the KL bound and the entropy rule hold together (CAS-MORE rescales the covariance
+            after its update instead); ``beta`` is unused.
+        csa_path, csa_gain, csa_kl_share, csa_band: as in
+            [`ProjectionPS`][rl.search.ProjectionPS].
         dtype: dtype of the search math.
 
     Diagnostics (besides ``kl``, ``entropy_loss``, ``objective``): ``eta``, ``omega`` (dual
     variables, in the units of the returns), ``dual`` (g, in the units of the returns),
     ``iterations``, ``fallback`` (0: none, 1: bracket end, 2: kept q) and ``concave`` (whether
-    the fitted model is concave).
+    the fitted model is concave); with ``step_size="csa"`` also ``entropy_target``,
+    ``entropy_low``, ``entropy_high`` and ``csa_ratio`` as in ProjectionPS.
     """
 
     def __init__(
@@ -344,6 +389,12 @@ class MORE(SearchDistribution):
         ridge: float = 1e-6,
         max_iter: int = 100,
         tol: float = 1e-9,
+        step_size: str = "bound",
+        csa_path: float | None = None,
+        csa_gain: float = 1.0,
+        csa_kl_share: float = 0.5,
+        csa_band: float = 0.0,
+        csa_normalize: str = "budget",
         dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__(mean, cov, eps=eps, seed=seed, dtype=dtype)
@@ -361,6 +412,22 @@ class MORE(SearchDistribution):
         self.ridge = float(ridge)
         self.max_iter = int(max_iter)
         self.tol = float(tol)
+        self.step_size = check_choice("step_size", step_size, ("bound", "csa"))
+        self.csa: CumulativeStepSize | None = None
+        if self.step_size == "csa":
+            self.csa = CumulativeStepSize(
+                self.batch_size,
+                self.dim,
+                self.eps,
+                self.dtype,
+                path=csa_path,
+                gain=csa_gain,
+                kl_share=csa_kl_share,
+                band=csa_band,
+                normalize=csa_normalize,
+            )
+        self._low: Tensor | None = None  # the band of the current update (csa), else None
+        self._high: float | Tensor = self.beta
 
     def _update(self, theta: Tensor, returns: Tensor) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         big_r, small_r, r0, y_mean, y_scale = fit_whitened(
@@ -368,12 +435,30 @@ class MORE(SearchDistribution):
         )
         rho, vecs = torch.linalg.eigh(big_r)
         rt = (vecs.mT @ small_r.unsqueeze(-1)).squeeze(-1)
+        extra: dict[str, Tensor] = {}
+        if self.csa is not None:
+            target, low, high = self.csa.band_for_update()
+            self._low, self._high = low, high
+            extra = {
+                "entropy_target": target,
+                "entropy_low": low,
+                "entropy_high": high,
+                "csa_ratio": self.csa.ratio(),
+            }
         w, w_feasible, iters = solve_more_dual(
-            rho, rt, self.eps, self._inner_beta(), self.tol, self.max_iter
+            rho, rt, self.eps, self._inner_beta(), self.tol, self.max_iter, self._inner_low()
         )
         new_mean, new_tril, sol, fallback = self._new_distribution(w, w_feasible, rho, vecs, rt)
+        if self.csa is not None:
+            self.csa.step(self._mean, self._scale_tril, new_mean)
         scale = y_scale.squeeze(-1)
-        g, _, _ = more_dual(sol.eta, sol.omega, big_r, small_r, r0, self.eps, self.beta)
+        # the entropy term of the Lagrangian with the bound that omega's sign makes active
+        active_bound = (
+            self._high
+            if self._low is None
+            else torch.where(sol.omega >= 0, torch.as_tensor(self._high), self._low)
+        )
+        g, _, _ = more_dual(sol.eta, sol.omega, big_r, small_r, r0, self.eps, active_bound)
         info = {
             "eta": sol.eta * scale,
             "omega": sol.omega * scale,
@@ -381,13 +466,24 @@ class MORE(SearchDistribution):
             "iterations": iters,
             "fallback": fallback,
             "concave": rho.amax(-1) < 0,
+            **extra,
         }
         return new_mean, new_tril, info
 
-    def _inner_beta(self) -> float:
-        """The entropy bound the dual is solved for: beta less a rounding slack, so that the
-        Gaussian rebuilt in the original coordinates still satisfies beta."""
-        return max(self.beta - self._slack, 0.0)
+    def _inner_beta(self) -> float | Tensor:
+        """The entropy bound the dual is solved for: beta (or the band's upper end) less a
+        rounding slack, so that the Gaussian rebuilt in the original coordinates still satisfies
+        it; an equality (band of width 0) is solved as it is."""
+        if self._low is None:
+            return max(self.beta - self._slack, 0.0)
+        high = torch.as_tensor(self._high)
+        return torch.where(high > self._low, high - self._slack, high)
+
+    def _inner_low(self) -> Tensor | None:
+        """The band's lower end plus the slack (None without a band)."""
+        if self._low is None:
+            return None
+        return torch.where(self._high > self._low, self._low + self._slack, self._low)
 
     @property
     def _slack(self) -> float:
@@ -402,12 +498,12 @@ class MORE(SearchDistribution):
         the bracket's feasible end, else q."""
         q_mean, q_tril = self._mean, self._scale_tril
         bounds = _eta_bounds(rho)
-        sol = _Solution(w, bounds, rt, self._inner_beta())
+        sol = _Solution(w, bounds, rt, self._inner_beta(), self._inner_low())
         new_mean, new_tril, feasible = self._gaussian(sol, vecs)
         fallback = torch.zeros(w.shape, dtype=torch.long)
         if bool(feasible.all()):
             return new_mean, new_tril, sol, fallback
-        safe = _Solution(w_feasible, bounds, rt, self._inner_beta())
+        safe = _Solution(w_feasible, bounds, rt, self._inner_beta(), self._inner_low())
         safe_mean, safe_tril, safe_ok = self._gaussian(safe, vecs)
         use_safe = ~feasible & safe_ok
         keep_q = ~feasible & ~safe_ok
@@ -416,7 +512,9 @@ class MORE(SearchDistribution):
         new_mean = torch.where(keep_q[:, None], q_mean, new_mean)
         new_tril = torch.where(keep_q[:, None, None], q_tril, new_tril)
         fallback = use_safe.long() + 2 * keep_q.long()
-        sol = _Solution(torch.where(use_safe, w_feasible, w), bounds, rt, self._inner_beta())
+        sol = _Solution(
+            torch.where(use_safe, w_feasible, w), bounds, rt, self._inner_beta(), self._inner_low()
+        )
         return new_mean, new_tril, sol, fallback
 
     def _gaussian(self, sol: _Solution, vecs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -436,6 +534,9 @@ class MORE(SearchDistribution):
             & torch.isfinite(new_mean).all(-1)
             & torch.isfinite(new_tril).all((-2, -1))
             & (gaussian_kl(new_mean, new_tril, q_mean, q_tril) <= self.eps + slack)
-            & (gaussian_entropy(q_tril) - gaussian_entropy(new_tril) <= self.beta + slack)
         )
+        loss = gaussian_entropy(q_tril) - gaussian_entropy(new_tril)
+        feasible = feasible & (loss <= self._high + slack)
+        if self._low is not None:
+            feasible = feasible & (loss >= self._low - slack)
         return new_mean, new_tril, feasible

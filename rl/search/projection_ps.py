@@ -33,8 +33,14 @@ import torch
 from torch import Tensor
 
 from projection_layers import GaussianEntropyKLProjection
-from projection_layers.functional import gaussian_log_prob
-from rl.search.base import SearchDistribution, standardize
+from projection_layers.functional import entropy_band_kl_projection, gaussian_log_prob
+from rl.search.base import (
+    CumulativeStepSize,
+    SearchDistribution,
+    check_choice,
+    rank_utilities,
+    standardize,
+)
 from rl.search.samples import importance_sampled_objective, whiten
 
 OptimizerFactory = Callable[..., torch.optim.Optimizer]
@@ -48,7 +54,7 @@ class ProjectionPS(SearchDistribution):
         cov: initial covariance ``[d, d]`` or ``[B, d, d]``.
         eps: the KL bound of Eq. (2), ``(0, inf)``.
         beta: the entropy-loss bound of Eq. (3), ``[0, eps)`` (the projection requires
-            ``beta < eps``).
+            ``beta < eps``); unused (and not checked) with ``step_size="csa"``.
         seed: seed of the sampler.
         optimizer: an optimizer class (or factory) called as ``optimizer(params, lr=lr,
             **optimizer_kwargs)``; default `Adam`.
@@ -74,11 +80,41 @@ class ProjectionPS(SearchDistribution):
             among all visited ones (all of them satisfy both bounds); else the last one.
         exact: use the exact-boundary projection (``GaussianEntropyKLProjection(exact=True)``,
             KL exactly eps wherever the bound is active) instead of the closed form of Sec. 3.
+            Only with ``step_size="bound"``.
+        step_size: how the entropy of the next distribution is set. ``"bound"`` (default): the
+            paper's Eq. (3), $\mathcal H(q) - \mathcal H(\pi) \le \beta$. ``"csa"``:
+            cumulative step-size adaptation
+            ([`CumulativeStepSize`][rl.search.base.CumulativeStepSize]): the entropy loss
+            $\Delta_t$ is chosen from the evolution path of the whitened mean steps
+            (normalised by $\sqrt{2\epsilon}$, the step length the KL bound allows) and
+            enforced with the KL bound by
+            [`entropy_band_kl_projection`][projection_layers.functional.entropy_band_kl_projection]
+            as $\Delta_t - w \le \mathcal H(q) - \mathcal H(\pi) \le \Delta_t + w$
+            (every iterate of the inner solve, so also the returned one); ``beta`` is unused.
+        csa_path: the path's rate c in (0, 1]; None: $1/(2 + d^{0.7})$ (CAS-MORE's default).
+        csa_gain: entropy change (nats) per unit of the path-length ratio minus 1, (0, inf).
+        csa_kl_share: the share kappa in (0, 1) of eps that the rescaling may use; bounds
+            $|\Delta_t|$ (about $\sqrt{\kappa\epsilon d}$).
+        csa_band: the band's half-width w >= 0 (0: the entropy loss is exactly $\Delta_t$).
+        rank_utilities: if True, Eq. (4) uses
+            [`rank_utilities`][rl.search.base.rank_utilities] of the returns in place of f
+            (CMA-ES's weights, standardized): the update is then invariant to strictly
+            increasing transforms of f. Overrides ``standardize_returns``.
+        start: where the inner solve starts. ``"q"`` (default): at $g^{-1}(q)$. ``"gradient"``:
+            the mean parameter on the KL boundary along the gradient of Eq. (4) at q,
+            $\nabla_\mu L|_{\pi=q} = \frac1K\sum_i f_i z_i$ in whitened coordinates
+            (the natural gradient, since q's Fisher matrix for the mean is I there), at
+            $\sqrt{2\epsilon}\,\nabla/\|\nabla\|$ (the mean step the KL bound allows);
+            the projection maps it into the constraint set, so the first iterate is already a
+            whole-budget step and fewer ``steps`` are needed.
         dtype: dtype of the search math.
 
     Diagnostics (besides ``kl``, ``entropy_loss``, ``objective``): ``surrogate`` (the maximized
     objective, with the standardized returns if so), ``surrogate_gain`` (its increase over q),
-    and ``best_step`` (the step of the returned iterate, 0 = q itself).
+    and ``best_step`` (the step of the returned iterate, 0 = q itself). With
+    ``step_size="csa"`` also ``entropy_target`` ($\Delta_t$), ``entropy_low`` and
+    ``entropy_high`` (the band enforced; ``entropy_loss`` lies in it) and ``csa_ratio``
+    ($\rho_t$).
     """
 
     def __init__(
@@ -96,11 +132,20 @@ class ProjectionPS(SearchDistribution):
         standardize_returns: bool = True,
         keep_best: bool = True,
         exact: bool = False,
+        step_size: str = "bound",
+        csa_path: float | None = None,
+        csa_gain: float = 1.0,
+        csa_kl_share: float = 0.5,
+        csa_band: float = 0.0,
+        csa_normalize: str = "budget",
+        rank_utilities: bool = False,
+        start: str = "q",
         dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__(mean, cov, eps=eps, seed=seed, dtype=dtype)
         beta = float(beta)
-        if not 0 <= beta < self.eps:
+        csa = check_choice("step_size", step_size, ("bound", "csa")) == "csa"
+        if not csa and not 0 <= beta < self.eps:
             raise ValueError(f"beta must be in [0, eps) = [0, {self.eps}), got {beta}")
         if not (lr > 0 and math.isfinite(lr)):
             raise ValueError(f"lr must be in (0, inf), got {lr}")
@@ -113,7 +158,28 @@ class ProjectionPS(SearchDistribution):
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
         self.standardize_returns = bool(standardize_returns)
         self.keep_best = bool(keep_best)
-        self.projection = GaussianEntropyKLProjection(self.eps, self.beta, exact=exact)
+        self.step_size = step_size
+        # the paper's projection (with step_size="csa" only for the default start, g^{-1}(q))
+        self.projection = GaussianEntropyKLProjection(
+            self.eps, self.beta if not csa else 0.0, exact=exact
+        )
+        self.rank_utilities = bool(rank_utilities)
+        self.start = check_choice("start", start, ("q", "gradient"))
+        self.csa: CumulativeStepSize | None = None
+        if self.step_size == "csa":
+            if exact:
+                raise ValueError("exact=True is only available with step_size='bound'")
+            self.csa = CumulativeStepSize(
+                self.batch_size,
+                self.dim,
+                self.eps,
+                self.dtype,
+                path=csa_path,
+                gain=csa_gain,
+                kl_share=csa_kl_share,
+                band=csa_band,
+                normalize=csa_normalize,
+            )
 
     def _make_optimizer(self, params: Iterable[Tensor]) -> torch.optim.Optimizer:
         return self.optimizer(params, lr=self.lr, **self.optimizer_kwargs)
@@ -122,17 +188,41 @@ class ProjectionPS(SearchDistribution):
         q_mean, q_tril = self._mean, self._scale_tril
         b, d = q_mean.shape
         z = whiten(theta, q_mean, q_tril)
-        y = standardize(returns)[0] if self.standardize_returns else returns
+        if self.rank_utilities:
+            y = rank_utilities(returns)
+        else:
+            y = standardize(returns)[0] if self.standardize_returns else returns
         zero = torch.zeros(b, d, dtype=self.dtype)
         eye = torch.eye(d, dtype=self.dtype).expand(b, d, d).contiguous()
         log_q = gaussian_log_prob(z, zero, eye)
         mean_p, tril_p = self.projection.inverse(zero, eye)
+        if self.start == "gradient":
+            grad = (y.unsqueeze(-1) * z).mean(-2)
+            norm = grad.norm(dim=-1, keepdim=True)
+            unit = torch.where(norm > 0, grad / norm.clamp_min(torch.finfo(norm.dtype).tiny), 0.0)
+            mean_p = mean_p + math.sqrt(2.0 * self.eps) * unit
         mean_p = mean_p.detach().clone().requires_grad_(True)
         tril_p = tril_p.detach().clone().requires_grad_(True)
         opt = self._make_optimizer([mean_p, tril_p])
+        extra: dict[str, Tensor] = {}
+        if self.csa is not None:
+            target, low, high = self.csa.band_for_update()
+            extra = {
+                "entropy_target": target,
+                "entropy_low": low,
+                "entropy_high": high,
+                "csa_ratio": self.csa.ratio(),
+            }
+
+            def project(mp: Tensor, tp: Tensor) -> tuple[Tensor, Tensor]:
+                return entropy_band_kl_projection(mp, tp, zero, eye, self.eps, low, high)
+        else:
+
+            def project(mp: Tensor, tp: Tensor) -> tuple[Tensor, Tensor]:
+                return self.projection(mp, tp, zero, eye)
 
         def objective() -> tuple[Tensor, Tensor, Tensor]:
-            m, lt = self.projection(mean_p, tril_p, zero, eye)
+            m, lt = project(mean_p, tril_p)
             return importance_sampled_objective(gaussian_log_prob(z, m, lt), log_q, y), m, lt
 
         best = torch.full((b,), -math.inf, dtype=self.dtype)
@@ -157,5 +247,12 @@ class ProjectionPS(SearchDistribution):
             opt.step()
         new_mean = q_mean + (q_tril @ best_m.unsqueeze(-1)).squeeze(-1)
         new_tril = q_tril @ best_l
-        info = {"surrogate": best, "surrogate_gain": best - start, "best_step": best_step}
+        if self.csa is not None:
+            self.csa.step(q_mean, q_tril, new_mean)
+        info = {
+            "surrogate": best,
+            "surrogate_gain": best - start,
+            "best_step": best_step,
+            **extra,
+        }
         return new_mean.detach(), new_tril.detach(), info
