@@ -25,7 +25,7 @@ interleaved, ``--repeats`` times, and every repeat prints its own ratios, so the
 shared machine shows. Run:
 
     python -m experiments.benchmarks.search_cost [--dims 2 5 10 20 50 100] [--repeats 3] \
-        [--out results/search_cost]
+        [--out results/search_cost] [--projection-ps start=gradient steps=25]
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -68,8 +69,11 @@ def sample_count(d: int) -> int:
     return int(4 + 3 * math.log(d))
 
 
-def one_run(method: str, d: int, iterations: int, seed: int) -> tuple[float, float]:
-    """One search; returns ``(median seconds per update, f at the final mean)``."""
+def one_run(
+    method: str, d: int, iterations: int, seed: int, pps_kwargs: dict[str, Any] | None = None
+) -> tuple[float, float]:
+    """One search; returns ``(median seconds per update, f at the final mean)``.
+    ``pps_kwargs``: extra keyword arguments of ProjectionPS (``--projection-ps``)."""
     f = quadratic(d)
     k = sample_count(d)
     mean0, cov0 = torch.ones(d, dtype=torch.float64), torch.eye(d, dtype=torch.float64)
@@ -78,7 +82,7 @@ def one_run(method: str, d: int, iterations: int, seed: int) -> tuple[float, flo
     elif method == "MORE":
         algo = MORE(mean0, cov0, eps=0.1, beta=0.05, ridge=0.1, seed=seed)
     else:
-        algo = ProjectionPS(mean0, cov0, eps=0.1, beta=0.05, seed=seed)
+        algo = ProjectionPS(mean0, cov0, eps=0.1, beta=0.05, seed=seed, **(pps_kwargs or {}))
     times = []
     for _ in range(iterations):
         start = time.perf_counter()
@@ -140,7 +144,24 @@ def main(argv: list[str] | None = None) -> None:
         "--skip-projection-ps-above", type=int, default=100, help="skip ProjectionPS for larger d"
     )
     parser.add_argument("--out", type=Path, default=None, help="folder for the summary table")
+    parser.add_argument(
+        "--projection-ps",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="ProjectionPS keyword arguments, e.g. start=gradient steps=25 (ints and floats "
+        "parsed as numbers)",
+    )
     args = parser.parse_args(argv)
+    pps_kwargs: dict[str, Any] = {}
+    for item in args.projection_ps:
+        key, _, value = item.partition("=")
+        for kind in (int, float, str):
+            try:
+                pps_kwargs[key] = kind(value)
+                break
+            except ValueError:
+                continue
     try:
         require("cma", "the search-cost benchmark (its CMA-ES column)")
     except ModuleNotFoundError as e:
@@ -152,6 +173,8 @@ def main(argv: list[str] | None = None) -> None:
         f"load average {os.getloadavg()[0]:.1f}"
     )
     print(f"machine: {machine}")
+    if pps_kwargs:
+        print(f"ProjectionPS options: {pps_kwargs}")
     ms: dict[tuple[int, str], list[float]] = {}
     final: dict[tuple[int, str], float] = {}
     for rep in range(args.repeats):
@@ -162,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
                 if method == "ProjectionPS" and d > args.skip_projection_ps_above:
                     cells.append(f"{method}: skipped")
                     continue
-                sec, fin = one_run(method, d, args.iterations, args.seed)
+                sec, fin = one_run(method, d, args.iterations, args.seed, pps_kwargs)
                 ms.setdefault((d, method), []).append(1e3 * sec)
                 final[(d, method)] = fin
             ms.setdefault((d, EVAL), []).append(1e3 * one_evaluation(d, args.eval_repeats, rep))

@@ -191,3 +191,29 @@ def test_bad_options_raise(kwargs, match):
             cls(torch.zeros(2, dtype=f64), torch.eye(2, dtype=f64), **kwargs)
     with pytest.raises(ValueError, match="exact=True is only available"):
         ProjectionPS(torch.zeros(2), torch.eye(2), step_size="csa", exact=True)
+
+
+@pytest.mark.parametrize("step_size", ["bound", "csa"])
+def test_gradient_start_keeps_the_bounds_and_moves_the_mean_at_once(step_size):
+    d = 4
+    gen = torch.Generator().manual_seed(3)
+    algo = ProjectionPS(
+        torch.zeros(d, dtype=f64),
+        torch.eye(d, dtype=f64),
+        eps=0.1,
+        beta=0.05,
+        seed=0,
+        steps=1,
+        start="gradient",
+        step_size=step_size,
+    )
+    for _ in range(5):
+        theta = algo.ask(8)
+        info = algo.tell(theta, _returns("linear", theta, gen))
+        assert info["kl"] <= 0.1 + 1e-9
+        if step_size == "bound":
+            assert info["entropy_loss"] <= 0.05 + 1e-9
+        else:
+            torch.testing.assert_close(info["entropy_loss"], info["entropy_target"])
+    with pytest.raises(ValueError, match="start must be one of"):
+        ProjectionPS(torch.zeros(2), torch.eye(2), start="middle")
