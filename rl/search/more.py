@@ -367,8 +367,12 @@ class MORE(SearchDistribution):
             \log s(\Delta_t - w))$, $\log s(b) = \frac1d(\sum_i\log a_i - 2b)$, so
             the KL bound and the entropy rule hold together (CAS-MORE rescales the covariance
             after its update instead); ``beta`` is unused.
-        csa_path, csa_gain, csa_kl_share, csa_band: as in
-            [`ProjectionPS`][rl.search.ProjectionPS].
+        csa_path: the path's rate, as in [`ProjectionPS`][rl.search.ProjectionPS].
+        csa_gain: entropy change per unit of the path-length ratio minus 1, as in ProjectionPS.
+        csa_kl_share: the share of eps the rescaling may use, as in ProjectionPS.
+        csa_band: the entropy band's half-width (0: an equality), as in ProjectionPS.
+        csa_normalize: ``"budget"`` (default, steps divided by sqrt(2 eps)) or
+            ``"direction"`` (unit steps), as in ProjectionPS.
         dtype: dtype of the search math.
 
     Diagnostics (besides ``kl``, ``entropy_loss``, ``objective``): ``eta``, ``omega`` (dual

@@ -93,9 +93,18 @@ class ProjectionPS(SearchDistribution):
             (every iterate of the inner solve, so also the returned one); ``beta`` is unused.
         csa_path: the path's rate c in (0, 1]; None: $1/(2 + d^{0.7})$ (CAS-MORE's default).
         csa_gain: entropy change (nats) per unit of the path-length ratio minus 1, (0, inf).
+            Default 1, chosen with CAS-MORE on generated quadratics (d = 10, K = 10, 80
+            updates, seeds 200-202, not the reported ones) over {0.5, 1, 2}: log10 final gap
+            near the optimum -1.14 / -1.35 / -0.83, far ones within 0.15 of each other.
         csa_kl_share: the share kappa in (0, 1) of eps that the rescaling may use; bounds
             $|\Delta_t|$ (about $\sqrt{\kappa\epsilon d}$).
         csa_band: the band's half-width w >= 0 (0: the entropy loss is exactly $\Delta_t$).
+        csa_normalize: how a mean step enters the path: ``"budget"`` (default) divides it by
+            $\sqrt{2\epsilon}$, so short steps (a bound that is not active, or most of the
+            budget spent on the covariance) shrink the distribution; ``"direction"`` uses its
+            unit direction. Chosen on generated quadratics (seeds 200-202, CAS-MORE): budget
+            was better near the optimum (log10 gap -1.35 against -0.03), direction slightly
+            better far from it (+2.05 against +2.11 on the sphere).
         rank_utilities: if True, Eq. (4) uses
             [`rank_utilities`][rl.search.base.rank_utilities] of the returns in place of f
             (CMA-ES's weights, standardized): the update is then invariant to strictly
