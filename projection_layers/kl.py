@@ -94,6 +94,16 @@ data, so they are skipped under ``torch.func`` transforms, ``torch.compile`` and
 `set_validate_args(False)`, where out-of-domain input is the caller's responsibility). A NaN in a
 row gives NaN in that row's output and nothing else.
 
+**The level-set variant** (`entropy_band_kl_projection()`, for step-size adaptation): a two-sided
+entropy bound $\text{low} \le \mathcal H(q) - \mathcal H(\pi) \le \text{high}$ (an equality
+when they meet) with the KL bound. The interpolation above raises the entropy
+($\log|\cdot|$ is concave), which breaks an upper entropy bound, so there the covariance is
+interpolated towards the rescaled q, $s^2\Sigma_q$ with $s = e^{-\Delta/d}$, and scaled back
+onto the entropy level of the entropy step; on that level the KL is linear in
+$\operatorname{tr}\Sigma$, so the same budget argument holds with $c_\Delta$ (`scale_kl()`,
+the KL of the rescaling alone) in place of 0 and needs $c_\Delta < \epsilon$ at both ends of
+the band.
+
 The module holds one constraint family: the closed form of Sec. 3 (the step sizes $\eta_1$ of the
 mean and $\eta_2$ of the covariance, then the interpolation), its exact-boundary variant, and the
 checks of their inputs.

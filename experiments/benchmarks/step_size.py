@@ -60,8 +60,9 @@ def run(
     seeds: list[int],
     eps: float,
     csa: dict | None = None,
+    pps: dict | None = None,
 ) -> tuple[list[float], float]:
-    """``csa``: keyword arguments of the CSA methods.
+    """``csa``: keyword arguments of the CSA methods; ``pps``: of both ProjectionPS methods.
 
     Returns ``(log10 f at the final means [seeds], max KL over updates)``."""
     made = [make_function(family, d, s) for s in seeds]
@@ -81,6 +82,7 @@ def run(
     kw = {"eps": eps, "seed": seeds[0]}
     if method.startswith("ProjectionPS"):
         cls = ProjectionPS
+        kw.update(pps or {})
     else:
         cls, kw["ridge"] = MORE, 0.1
     if method.endswith("CSA") or method == "CAS-MORE":
@@ -95,6 +97,20 @@ def run(
         worst = max(worst, float(info["kl"].max()))
     final = torch.stack([f(algo.mean[i]) for i, (_, f) in enumerate(made)])
     return torch.log10(final.clamp_min(1e-300)).tolist(), worst
+
+
+def _options(items: list[str]) -> dict[str, int | float | str]:
+    """``KEY=VALUE`` items as keyword arguments (ints, then floats, else strings)."""
+    out: dict[str, int | float | str] = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        for kind in (int, float, str):
+            try:
+                out[key] = kind(value)
+                break
+            except ValueError:
+                continue
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -113,18 +129,19 @@ def main(argv: list[str] | None = None) -> None:
         metavar="KEY=VALUE",
         help="keyword arguments of the CSA methods, e.g. csa_gain=2 csa_normalize=direction",
     )
+    parser.add_argument(
+        "--projection-ps",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="keyword arguments of both ProjectionPS methods, e.g. start=gradient steps=25",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    csa: dict[str, float | str] = {}
-    for item in args.csa:
-        key, _, value = item.partition("=")
-        try:
-            csa[key] = float(value)
-        except ValueError:
-            csa[key] = value
+    csa, pps = _options(args.csa), _options(args.projection_ps)
     print(
         f"d={args.d} K={args.k} updates={args.updates} eps={args.eps} seeds={args.seeds} "
-        f"csa={csa}: "
+        f"csa={csa} projection_ps={pps}: "
         "log10 f at the final mean (mean over seeds [per seed]), max KL"
     )
     print("| method | " + " | ".join(args.families) + " |")
@@ -133,7 +150,9 @@ def main(argv: list[str] | None = None) -> None:
         cells = []
         for fam in args.families:
             start = time.perf_counter()
-            vals, worst = run(method, fam, args.d, args.k, args.updates, args.seeds, args.eps, csa)
+            vals, worst = run(
+                method, fam, args.d, args.k, args.updates, args.seeds, args.eps, csa, pps
+            )
             sec = time.perf_counter() - start
             per = ", ".join(f"{v:+.2f}" for v in vals)
             kl = "" if math.isnan(worst) else f" kl<={worst:.4g}"
