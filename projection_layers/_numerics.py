@@ -88,7 +88,8 @@ def bracketed_newton(
         lo = torch.where(left, v, lo)
         hi = torch.where(left, hi, v)
         newton = v - val / slope
-        ok = (newton >= lo) & (newton <= hi)
+        # inside the bracket: clamping changes nothing (a NaN step stays NaN and fails the test)
+        ok = torch.clamp(newton, lo, hi) == newton
         v = torch.where(ok, newton, 0.5 * (lo + hi))
     return (v, lo, converged) if feasible_end else v
 

@@ -87,27 +87,45 @@ def _masks(allowed: Tensor | None, sizes: tuple[int, ...]) -> list[Tensor | None
     return [None] * (1 if len(set(sizes)) == 1 else len(sizes))
 
 
+def _part_entropy(p: Tensor, log_p: Tensor, allowed: Tensor | None) -> Tensor:
+    r"""$\mathcal H(p) = -\sum_i p_i\log p_i$ over the last dimension from both forms of p
+    (a masked entry, where $\log p_i = -\infty$, adds 0)."""
+    return -torch.linalg.vecdot(p, where_allowed(log_p, allowed, 0.0))
+
+
 def _moments(
-    s: Tensor, parts: list[Tensor], masks: list[Tensor | None]
-) -> tuple[Tensor, Tensor, list[Tensor]]:
-    r"""At temperature 1/s: the total entropy $\sum_g \mathcal H(p_g)$, the total variance
-    $\sum_g \operatorname{Var}_{p_g}(z_g)$ (each ``[...]``) and the log-probabilities per part
-    (``-inf`` on masked entries, where the parts hold 0). The solve calls it once per Newton
-    step: few ops, no allocation beyond them."""
-    entropy = variance = None
-    logs = []
+    s: Tensor, parts: list[Tensor], masks: list[Tensor | None], entropy: bool = True
+) -> tuple[Tensor | None, Tensor, list[tuple[Tensor, Tensor]]]:
+    r"""At temperature 1/s: the total entropy $\sum_g \mathcal H(p_g)$ (``None`` without
+    ``entropy``), the total variance $\sum_g \operatorname{Var}_{p_g}(z_g)$ (each ``[...]``) and,
+    per part, $p_g$ and the centred logits $z_g - \mathbb E_{p_g}[z_g]$ ($p_g$ is 0 on masked
+    entries, where the parts hold 0). The solve calls it once per Newton step and the backward
+    once (without the entropy): few ops, no allocation beyond them."""
+    total = variance = None
+    terms = []
     for z, allowed in zip(parts, masks, strict=True):
         scale = s.reshape(s.shape + (1,) * (z.dim() - s.dim()))
         log_p = torch.log_softmax(where_allowed(scale * z, allowed, -math.inf), dim=-1)
         p = log_p.exp()
-        mean = torch.linalg.vecdot(p, z)
-        h = -torch.linalg.vecdot(p, where_allowed(log_p, allowed, 0.0))
-        var = torch.linalg.vecdot(p, (z - mean.unsqueeze(-1)).square())
-        h, var = sum_factors(h, s.dim()), sum_factors(var, s.dim())
-        entropy = h if entropy is None else entropy + h
+        centred = z - torch.linalg.vecdot(p, z).unsqueeze(-1)
+        var = sum_factors(torch.linalg.vecdot(p, centred.square()), s.dim())
         variance = var if variance is None else variance + var
-        logs.append(log_p)
-    return entropy, variance, logs
+        if entropy:
+            h = sum_factors(_part_entropy(p, log_p, allowed), s.dim())
+            total = h if total is None else total + h
+        terms.append((p, centred))
+    return total, variance, terms
+
+
+def _entropy(parts: list[Tensor], masks: list[Tensor | None], batch_dims: int) -> Tensor:
+    r"""The total entropy $\sum_g \mathcal H(\operatorname{softmax}(z_g))$ at $s = 1$, ``[...]``:
+    the bound test of the forward (`_moments` at s = 1 without the variance)."""
+    total = None
+    for z, allowed in zip(parts, masks, strict=True):
+        log_p = torch.log_softmax(where_allowed(z, allowed, -math.inf), dim=-1)
+        h = sum_factors(_part_entropy(log_p.exp(), log_p, allowed), batch_dims)
+        total = h if total is None else total + h
+    return total
 
 
 def _ranges(
@@ -116,6 +134,15 @@ def _ranges(
     r"""$\sum_g\Delta_g$, $\sum_g\Delta_g^2$ ($\Delta_g$ the range of the allowed $z_g$) and
     $\sum_g \operatorname{Var}_{u_g}(z_g)$ under the uniform distribution on the allowed
     categories, each ``[...]``."""
+    if len(parts) == 1 and masks[0] is None:  # one part, nothing masked: no zeros to add to
+        z, dims = parts[0], len(batch)
+        delta = z.amax(-1) - z.amin(-1)
+        var = z.var(-1, unbiased=False)
+        return (
+            sum_factors(delta, dims),
+            sum_factors(delta.square(), dims),
+            sum_factors(var, dims),
+        )
     lin = torch.zeros(batch, dtype=parts[0].dtype, device=parts[0].device)
     quad = torch.zeros_like(lin)
     var_u = torch.zeros_like(lin)
@@ -165,7 +192,8 @@ def _temperature_root(
         # log(KL / H) = log((log N - beta) / beta): close to linear in log s where s is small
         # (KL ~ s^2 Var / 2) and where H is small (-log H ~ s times a logit gap); each side is
         # resolved where it is small, so a bound near 0 or near log N is found as well
-        log_ratio = log_target - beta.clamp_min(tiny).log()
+        log_beta = beta.clamp_min(tiny).log()
+        log_ratio = log_target - log_beta
 
         def fn(v: Tensor) -> tuple[Tensor, Tensor]:
             s = v.exp()
@@ -185,7 +213,7 @@ def _temperature_root(
         guess = torch.maximum(guess.clamp(max=0.0), lo)
         # F's terms are logs of the size of log(KL) and log(H) at the root: their rounding, not
         # 8 ulp of 1, is what F can resolve (a bound of 1e-48 has log H = -110, F is noisy at 1e-14)
-        terms = log_target.abs() + beta.clamp_min(tiny).log().abs() + log_n * (-log_target).exp()
+        terms = log_target.abs() + log_beta.abs() + log_n * (-log_target).exp()
         tol = accept * terms.clamp_min(1.0)
         # rows where the bound holds have no root below s = 1; below COMPACT_MIN_ROWS they are
         # solved along (and discarded), and must not hold back the early stop of the others
@@ -210,7 +238,14 @@ def _temperature_root(
     rows = (z, beta, gap, log_target, active)
     if allowed is not None:
         rows = (*rows, allowed, log_n)
-    return on_rows(active, torch.zeros_like(gap), solve, *rows)
+    if not is_plain_eager(z):
+        return on_rows(active, torch.zeros_like(gap), solve, *rows)
+    # no autograd and no transform: inference mode skips the version counters and view tracking
+    # of every op of the solve (about 15% of its CPU time, measured on 64 rows); the clone
+    # gives a normal tensor back
+    with torch.inference_mode():
+        v = on_rows(active, torch.zeros_like(gap), solve, *rows)
+    return v.clone()
 
 
 class _Temperature(torch.autograd.Function):
@@ -230,9 +265,7 @@ class _Temperature(torch.autograd.Function):
         z: Tensor, beta: Tensor, sizes: tuple[int, ...], allowed: Tensor | None
     ) -> tuple[Tensor, Tensor]:
         parts, masks = groups(z, sizes), _masks(allowed, sizes)
-        ones = torch.ones(z.shape[:-1], dtype=z.dtype, device=z.device)
-        entropy, _, _ = _moments(ones, parts, masks)
-        active = entropy < beta
+        active = _entropy(parts, masks, z.dim() - 1) < beta
         v = _temperature_root(z, beta, sizes, active, allowed)
         return torch.where(active, v.exp(), torch.ones_like(v)), active
 
@@ -249,20 +282,20 @@ class _Temperature(torch.autograd.Function):
         z, beta, s, allowed, active = ctx.saved_tensors
         sizes = ctx.sizes
         parts, masks = groups(z, sizes), _masks(allowed, sizes)
-        _, var, logs = _moments(s, parts, masks)
+        _, var, terms = _moments(s, parts, masks, entropy=False)
         # where s V vanishes (a bound at log N: the uniform distribution for any logits) the
         # derivatives are 0; safe operands keep the unselected branch finite
         live = active & (s * var > torch.finfo(z.dtype).tiny ** 0.5)
         s_safe = torch.where(live, s, torch.ones_like(s))
         var_safe = torch.where(live, var, torch.ones_like(var))
         # ds/dbeta = -1/(s V) and ds/dz_i = -s p_i (z_i - m) / V
-        g_beta = torch.where(live, -g_s / (s_safe * var_safe), torch.zeros_like(g_s))
+        g_beta = None
+        if ctx.needs_input_grad[1]:
+            g_beta = torch.where(live, -g_s / (s_safe * var_safe), torch.zeros_like(g_s))
         coef = torch.where(live, -g_s * s_safe / var_safe, torch.zeros_like(g_s))
-        grads = []
-        for part, log_p in zip(parts, logs, strict=True):
-            p = log_p.exp()
-            centred = part - torch.linalg.vecdot(p, part).unsqueeze(-1)
-            grads.append(coef.reshape(s.shape + (1,) * (part.dim() - s.dim())) * p * centred)
+        grads = [
+            coef.reshape(s.shape + (1,) * (p.dim() - s.dim())) * p * centred for p, centred in terms
+        ]
         return _side_by_side(grads, sizes), g_beta, None, None
 
 
