@@ -41,6 +41,7 @@ input and output, so second derivatives (TRPO's Fisher-vector products) are exac
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -161,12 +162,45 @@ def _ranges(
     return lin, quad, var_u
 
 
+@functools.lru_cache(maxsize=16)
+def _two_category_root(beta: float, device: torch.device) -> float:
+    r"""$x^* > 0$ with $\mathcal H(\operatorname{softmax}((0, x^*))) = \beta$: the solve itself on
+    the row $(0, 10^3)$ in float64 (its entropy underflows to 0, so the root lies below s = 1);
+    cached, since a policy's bound changes once per iteration."""
+    dtype = torch.float64
+    z = torch.tensor([[0.0, 1e3]], dtype=dtype, device=device)
+    b = torch.tensor([beta], dtype=dtype, device=device)
+    active = torch.ones(1, dtype=torch.bool, device=device)
+    v = _temperature_root(z, b, (2,), active, None, two_category_start=False)
+    return 1e3 * v.exp().item()
+
+
+def _two_category_start(
+    z: Tensor, beta: Tensor, sizes: tuple[int, ...], active: Tensor, allowed: Tensor | None
+) -> Tensor | None:
+    r"""The root for two categories and one bound for all rows, or ``None``.
+
+    With two categories the entropy depends on the logits only through $s|z_1 - z_0|$, so every
+    active row has $s = x^*/|z_1 - z_0|$ for the one $x^*$ of the bound (`_two_category_root()`);
+    the solve accepts it where F is within its tolerance there, as it accepts a Newton iterate,
+    and solves as usual otherwise (rounding of $s z_i$ when the logits share a large offset).
+    Plain eager only (it reads the bound); 0 where inactive."""
+    if sizes != (2,) or allowed is not None or not is_plain_eager(z) or beta.numel() == 0:
+        return None
+    if beta.numel() > 1 and any(beta.stride()):  # one bound per row
+        return None
+    x = _two_category_root(float(beta.reshape(-1)[0]), z.device)
+    gap = (z[..., 1] - z[..., 0]).abs()
+    return torch.where(active, math.log(x) - gap.log(), 0.0)
+
+
 def _temperature_root(
     z: Tensor,
     beta: Tensor,
     sizes: tuple[int, ...],
     active: Tensor,
     allowed: Tensor | None,
+    two_category_start: bool = True,
 ) -> Tensor:
     """$v = \\log s$ with the total entropy of ``softmax(s z_g)`` equal to ``beta`` where
     ``active`` (else 0), never on the infeasible side. No autograd."""
@@ -178,12 +212,15 @@ def _temperature_root(
     steps = TEMPERED_NEWTON_STEPS.get(dtype, TEMPERED_NEWTON_STEPS[torch.float32])
     accept = _ACCEPT_ULPS * torch.finfo(dtype).eps  # |log KL - log target| of a converged root
 
+    start = _two_category_start(z, beta, sizes, active, allowed) if two_category_start else None
+
     def solve(
         z: Tensor,
         beta: Tensor,
         gap: Tensor,
         log_target: Tensor,
         live: Tensor,
+        start: Tensor,
         allowed: Tensor | None = None,
         log_n: float | Tensor = log_n,
     ) -> Tensor:
@@ -204,13 +241,6 @@ def _temperature_root(
             slope = s.square() * var * (kl.reciprocal() + h.reciprocal())
             return kl.log() - h.log() - log_ratio, slope
 
-        lin, quad, var_u = _ranges(parts, masks, z.shape[:-1])
-        s_lo = torch.maximum(gap / lin.clamp_min(tiny), (8.0 * gap / quad.clamp_min(tiny)).sqrt())
-        lo = s_lo.clamp(tiny, 1.0).log().clamp_min(log_floor(dtype))
-        # the second-order guess KL ~ s^2 Var_u(z) / 2, where it is feasible
-        guess = 0.5 * ((2.0 * gap).clamp_min(tiny).log() - var_u.clamp_min(tiny).log())
-        # the first step starts from it (its value then tightens the bracket on one side)
-        guess = torch.maximum(guess.clamp(max=0.0), lo)
         # F's terms are logs of the size of log(KL) and log(H) at the root: their rounding, not
         # 8 ulp of 1, is what F can resolve (a bound of 1e-48 has log H = -110, F is noisy at 1e-14)
         terms = log_target.abs() + log_beta.abs() + log_n * (-log_target).exp()
@@ -218,6 +248,16 @@ def _temperature_root(
         # rows where the bound holds have no root below s = 1; below COMPACT_MIN_ROWS they are
         # solved along (and discarded), and must not hold back the early stop of the others
         tol = torch.where(live, tol, torch.full_like(tol, math.inf))
+        if exact_start:  # the root of two categories from that of one bound (see below)
+            if bool((fn(start)[0].abs() <= tol).all()):
+                return start  # accepted as a converged Newton iterate is
+        lin, quad, var_u = _ranges(parts, masks, z.shape[:-1])
+        s_lo = torch.maximum(gap / lin.clamp_min(tiny), (8.0 * gap / quad.clamp_min(tiny)).sqrt())
+        lo = s_lo.clamp(tiny, 1.0).log().clamp_min(log_floor(dtype))
+        # the second-order guess KL ~ s^2 Var_u(z) / 2, where it is feasible
+        guess = 0.5 * ((2.0 * gap).clamp_min(tiny).log() - var_u.clamp_min(tiny).log())
+        # the first step starts from it (its value then tightens the bracket on one side)
+        guess = torch.maximum(guess.clamp(max=0.0), lo)
         v, lo, converged = bracketed_newton(
             fn, lo, torch.zeros_like(lo), steps, feasible_end=True, tol=tol, start=guess
         )
@@ -235,7 +275,8 @@ def _temperature_root(
         ok = torch.nan_to_num(fn(nudged)[0], nan=1.0) <= 0
         return torch.where(converged | (val <= tol), v, torch.where(ok, nudged, lo))
 
-    rows = (z, beta, gap, log_target, active)
+    exact_start = start is not None
+    rows = (z, beta, gap, log_target, active, torch.zeros_like(gap) if start is None else start)
     if allowed is not None:
         rows = (*rows, allowed, log_n)
     if not is_plain_eager(z):

@@ -227,3 +227,35 @@ def test_float32_root_one_rounding_step_past_the_bound_is_nudged_onto_it():
     entropy = _entropy(PF.softmax_entropy_projection(z, beta, method="tempered"))
     assert entropy.item() >= beta - _tol(torch.float32, beta)
     assert abs(entropy.item() - beta) <= _tol(torch.float32, beta)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_two_categories_start_from_the_root_of_the_bound(dtype):
+    """Two categories: every active row's root is x*(beta) / |z_1 - z_0| (the solve's start,
+    accepted where F is within its tolerance); rows whose logits share a large offset, where
+    s z_i rounds, fall back to the Newton steps and still satisfy the bound."""
+    from projection_layers import tempered
+
+    gen = torch.Generator().manual_seed(3)
+    logits = (torch.randn(64, 2, generator=gen, dtype=torch.float64) * 3).to(dtype)
+    logits[:4] += torch.tensor([[1e3], [-1e3], [3e4], [5.0]], dtype=dtype)  # offsets
+    for beta in (0.05, 0.4, 0.69):
+        log_p = PF.softmax_entropy_projection(logits, beta, method="tempered")
+        entropy = _entropy(log_p)
+        active = PF.softmax_entropy(logits) < beta
+        assert active.sum() > 4
+        tol = _tol(dtype, beta)
+        assert (entropy >= beta - tol).all()
+        # float32 with logits of 1e3-3e4 may stall a little inside (see TEMPERED_NEWTON_STEPS)
+        on = active.clone()
+        if dtype == torch.float32:
+            on[:3] = False
+        assert ((entropy - beta)[on].abs() <= tol).all()
+        # the same roots as the solve without the start (in float32, where the rounding of F
+        # lets both stop anywhere within its tolerance, not in those rows)
+        b = torch.tensor(beta, dtype=dtype).expand(64)  # one bound: the start applies
+        assert tempered._two_category_start(logits, b, (2,), active, None) is not None
+        plain = tempered._temperature_root(logits, b, (2,), active, None, two_category_start=False)
+        fast = tempered._temperature_root(logits, b, (2,), active, None)
+        atol = 1e-5 if dtype == torch.float32 else 1e-12
+        torch.testing.assert_close(fast[on], plain[on], rtol=0, atol=atol)
