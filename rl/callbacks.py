@@ -245,7 +245,7 @@ class EntropyMetricsCallback(BaseCallback):
         self._old_obs: th.Tensor | None = None
         self._old_dist: Any = None
         self._returns: list[float] = []
-        self._previous_policy: Any = None
+        self._previous_state: dict[str, th.Tensor] | None = None
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
@@ -319,11 +319,16 @@ class EntropyMetricsCallback(BaseCallback):
 
     def _drift(self, obs: Any, dist: Any) -> dict[str, float | None]:
         """``kl_next_*`` (see the module docstring) of the policy that collected this rollout,
-        whose distribution on its states is ``dist``; keeps a copy of that policy for the next
-        rollout."""
+        whose distribution on its states is ``dist``; keeps a copy of that policy's state (its
+        ``state_dict``, bound included) for the next rollout, where it is loaded into the policy
+        for one ``get_distribution`` and the current state put back. (A ``deepcopy`` of the
+        policy fails where its distribution holds tensors of a graph, as gSDE's exploration
+        matrices.)"""
         from rl.trust_region import family_of
 
-        previous, self._previous_policy = self._previous_policy, copy.deepcopy(self.model.policy)
+        policy = self.model.policy
+        previous = self._previous_state
+        self._previous_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         out: dict[str, float | None] = dict.fromkeys(_DRIFT, None)
         try:
             family = family_of(dist)
@@ -333,7 +338,11 @@ class EntropyMetricsCallback(BaseCallback):
             return out
         with th.no_grad():
             now = tuple(p.double() for p in family.params(dist))
-            before = tuple(p.double() for p in family.params(previous.get_distribution(obs)))
+            policy.load_state_dict(previous)
+            try:
+                before = tuple(p.double() for p in family.params(policy.get_distribution(obs)))
+            finally:
+                policy.load_state_dict(self._previous_state)
             kl = family.kl(now, before)
         out.update(
             kl_next_mean=float(kl.mean()),
