@@ -210,9 +210,10 @@ _LOGGED = (
 
 _DRIFT = ("kl_next_mean", "kl_next_p99", "kl_next_max")
 
-_ACTING_POLICIES: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
-"""Model -> a copy of the policy that collected its last rollout (for ``kl_next_*``): kept
-beside the model, not in it, so that it outlives a callback but is never saved with it."""
+_ACTING_STATES: weakref.WeakKeyDictionary[Any, dict[str, th.Tensor]] = weakref.WeakKeyDictionary()
+"""Model -> the ``state_dict`` of the policy that collected its last rollout (for
+``kl_next_*``): kept beside the model, not in it, so that it outlives a callback (one ``learn``
+call) but is never saved with the model."""
 
 
 def _projection_diagnostics(stats: dict[str, th.Tensor], active: th.Tensor | None) -> dict:
@@ -324,12 +325,17 @@ class EntropyMetricsCallback(BaseCallback):
 
     def _drift(self, obs: Any, dist: Any) -> dict[str, float | None]:
         """``kl_next_*`` (see the module docstring) of the policy that collected this rollout,
-        whose distribution on its states is ``dist``; keeps a copy of that policy for the next
-        rollout."""
+        whose distribution on its states is ``dist``; keeps a copy of that policy's state (its
+        ``state_dict``, bound included) for the next rollout, where it is loaded into the policy
+        for one ``get_distribution`` and the current state put back. (A ``deepcopy`` of the
+        policy fails where its distribution holds tensors of a graph, as gSDE's exploration
+        matrices.)"""
         from rl.trust_region import family_of
 
-        previous = _ACTING_POLICIES.get(self.model)
-        _ACTING_POLICIES[self.model] = copy.deepcopy(self.model.policy)
+        policy = self.model.policy
+        previous = _ACTING_STATES.get(self.model)
+        current = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+        _ACTING_STATES[self.model] = current
         out: dict[str, float | None] = dict.fromkeys(_DRIFT, None)
         try:
             family = family_of(dist)
@@ -339,7 +345,11 @@ class EntropyMetricsCallback(BaseCallback):
             return out
         with th.no_grad():
             now = tuple(p.double() for p in family.params(dist))
-            before = tuple(p.double() for p in family.params(previous.get_distribution(obs)))
+            policy.load_state_dict(previous)
+            try:
+                before = tuple(p.double() for p in family.params(policy.get_distribution(obs)))
+            finally:
+                policy.load_state_dict(current)
             kl = family.kl(now, before)
         out.update(
             kl_next_mean=float(kl.mean()),
