@@ -68,16 +68,19 @@ plus $\log N/(\log N - \beta)$ (at least 1): the rounding of F, not 8 ulp of 1. 
 the cancellation in $\mathrm{KL} = \log N - \mathcal H$ near the largest entropy; in entropy
 units it is 8 ulp of $\log N$."""
 
-TEMPERED_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 13, torch.float32: 11}
+TEMPERED_NEWTON_STEPS: dict[torch.dtype, int] = {torch.float64: 16, torch.float32: 11}
 """Newton steps of the temperature root at most, by dtype (other dtypes: the float32 count),
 the first from the second-order guess; in eager mode the solve stops as soon as every row has
 converged (typically after 3-6 steps).
 Chosen from a sweep over n = 2..1000 categories, logits of scale 0.1..1e4 and bounds from 0.01 to
 1 - 1e-9 of log n: with these counts every float64 entropy is within 3e-14 of the bound, float32
-within 4e-6 (its rounding) for logits up to 10 in size; a row that does not converge keeps the
-feasible end of its bracket. In float32 with logits of 1e4 the rounding of F can stall Newton
-there: measured over 16 x 2100 rows (n = 2..200, random bounds), 36 active rows landed more than
-1e-5 nats inside the bound, the worst 7e-3 inside; every row satisfied the bound."""
+within 4e-6 (its rounding) for logits up to 10 in size (13 float64 steps were enough for 9347
+active rows of logits up to 1e4 but left one row of 91 logits of 1e4 at 3.7e-12 inside, found by
+a property test; 16 land it, and rows that converge earlier stop earlier); a row that does not
+converge keeps the feasible end of its bracket. In float32 with logits of 1e4 the rounding of F
+can stall Newton there: measured over 16 x 2100 rows (n = 2..200, random bounds), 36 active rows
+landed more than 1e-5 nats inside the bound, the worst 7e-3 inside; every row satisfied the
+bound."""
 
 
 def _masks(allowed: Tensor | None, sizes: tuple[int, ...]) -> list[Tensor | None]:

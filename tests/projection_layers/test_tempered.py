@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from projection_layers import BernoulliEntropyProjection, SoftmaxEntropyProjection
@@ -32,6 +32,7 @@ def _entropy(log_p, sizes=None):
     frac=st.floats(-0.5, 1.0),
     dtype=dtypes,
 )
+@example(n=91, seed=866, scale=1e4, frac=0.1484375, dtype=torch.float64)  # needed 16 steps
 def test_lands_on_the_bound_where_active_and_is_the_identity_elsewhere(n, seed, scale, frac, dtype):
     gen = torch.Generator().manual_seed(seed)
     logits = (torch.randn(16, n, generator=gen, dtype=torch.float64) * scale).to(dtype)
