@@ -1,5 +1,8 @@
 r"""BBOB: ProjectionPS, MORE, REPS and CMA-ES on COCO's 24 noiseless functions.
 
+``algos`` may also name ``ProjectionPS-CSA`` and ``CAS-MORE``, the two with the entropy set by
+cumulative step-size adaptation (see [`searchers`][experiments.studies.searchers]).
+
 Setting (defaults of `Config`, repeated in ``configs/bbob.yaml``): the ``bbob`` suite of
 coco-experiment, functions 1-24, dimensions 2, 5, 10, 20, instances 1-3; a budget of
 ``budget * d`` evaluations per problem; the same population for all algorithms,
@@ -46,12 +49,13 @@ import torch
 
 from experiments.runner import Run
 from experiments.studies.plotting import save_figure, write_table, write_text
-from experiments.tools.cma_es import CMAES
-from rl.search import MORE, REPS, ProjectionPS
+from experiments.studies.searchers import SEARCHERS, make_searcher
 
 __all__ = ["ALGOS", "TARGETS", "Config", "ecdf_area", "report", "run", "runs"]
 
-ALGOS: tuple[str, ...] = ("ProjectionPS", "MORE", "REPS", "CMA-ES")
+ALGOS: tuple[str, ...] = SEARCHERS
+"""Every searcher of the study (see [`searchers`][experiments.studies.searchers])."""
+DEFAULT_ALGOS: tuple[str, ...] = ("ProjectionPS", "MORE", "REPS", "CMA-ES")
 TARGETS: np.ndarray = 10.0 ** np.linspace(2.0, -8.0, 51)
 """The 51 target precisions $f - f^*$ of the ECDFs."""
 GROUPS: dict[str, range] = {
@@ -81,7 +85,7 @@ class Config:
         cocopp: run cocopp in the report (slow; needs the raw logs of every run).
     """
 
-    algos: list[str] = field(default_factory=lambda: list(ALGOS))
+    algos: list[str] = field(default_factory=lambda: list(DEFAULT_ALGOS))
     dims: list[int] = field(default_factory=lambda: [2, 5, 10, 20])
     functions: list[int] = field(default_factory=lambda: list(range(1, 25)))
     instances: list[int] = field(default_factory=lambda: [1, 2, 3])
@@ -144,10 +148,17 @@ def _search(cfg: Config, algo: str, problems: list[Any], seed: int) -> list[np.n
     k = population(d)
     iterations = cfg.budget * d // k
     x0 = np.stack([np.asarray(p.initial_solution, dtype=float) for p in problems])
+    settings = {
+        "eps": cfg.eps,
+        "beta": cfg.beta,
+        "more_ridge": cfg.more_ridge,
+        "sigma0": cfg.sigma0,
+        "population": k,
+    }
     if algo == "CMA-ES":
         out = []
         for i, p in enumerate(problems):
-            es = CMAES(x0[i], cfg.sigma0, k, seed + i)
+            es = make_searcher(algo, torch.as_tensor(x0[i]), None, seed=seed + i, **settings)
             xs = []
             for _ in range(iterations):
                 theta = es.ask()
@@ -158,12 +169,7 @@ def _search(cfg: Config, algo: str, problems: list[Any], seed: int) -> list[np.n
     b = len(problems)
     mean = torch.as_tensor(x0, dtype=torch.float64)
     cov = (cfg.sigma0**2 * torch.eye(d, dtype=torch.float64)).expand(b, d, d).clone()
-    if algo == "ProjectionPS":
-        searcher: Any = ProjectionPS(mean, cov, eps=cfg.eps, beta=cfg.beta, seed=seed)
-    elif algo == "MORE":
-        searcher = MORE(mean, cov, eps=cfg.eps, beta=cfg.beta, ridge=cfg.more_ridge, seed=seed)
-    else:
-        searcher = REPS(mean, cov, eps=cfg.eps, seed=seed)
+    searcher = make_searcher(algo, mean, cov, seed=seed, **settings)
     xs = []
     for _ in range(iterations):
         theta = searcher.ask(k)

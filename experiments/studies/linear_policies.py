@@ -1,5 +1,8 @@
 r"""Linear policies on MuJoCo (the setting of Mania et al., 2018): ProjectionPS, MORE, CMA-ES.
 
+``algos`` may also name ``ProjectionPS-CSA`` and ``CAS-MORE``, the two with the entropy set by
+cumulative step-size adaptation (see [`searchers`][experiments.studies.searchers]).
+
 The policy is $a = M\,\mathrm{diag}(\sigma_s)^{-1}(s - \mu_s)$ with $\theta = \mathrm{vec}(M)$
 (no bias, as in Mania et al.'s ARS), $\mu_s, \sigma_s$ the running mean and standard deviation of
 every state visited so far (their observation normalization, "V2"; frozen during an iteration,
@@ -36,12 +39,14 @@ import torch
 
 from experiments.runner import Run
 from experiments.studies.plotting import plot_mean_std, save_figure, write_table, write_text
+from experiments.studies.searchers import SEARCHERS, make_searcher
 from experiments.tools.cma_es import CMAES
-from rl.search import MORE, ProjectionPS
 
 __all__ = ["ALGOS", "MANIA", "Config", "report", "run", "runs"]
 
-ALGOS: tuple[str, ...] = ("ProjectionPS", "MORE", "CMA-ES")
+ALGOS: tuple[str, ...] = tuple(a for a in SEARCHERS if a != "REPS")
+"""Every searcher of the study (see [`searchers`][experiments.studies.searchers])."""
+DEFAULT_ALGOS: tuple[str, ...] = ("ProjectionPS", "MORE", "CMA-ES")
 MANIA: dict[str, str] = {
     "Swimmer-v5": "ARS: average return > 325 (their Table 1 threshold, reached by V1/V2)",
     "Hopper-v5": "ARS V2-t: 3120 threshold (Table 1), up to ~3900 (Table 3)",
@@ -69,7 +74,7 @@ class Config:
     """
 
     envs: list[str] = field(default_factory=lambda: ["Swimmer-v5", "Hopper-v5"])
-    algos: list[str] = field(default_factory=lambda: list(ALGOS))
+    algos: list[str] = field(default_factory=lambda: list(DEFAULT_ALGOS))
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     iterations: int = 100
     horizon: int = 1000
@@ -191,14 +196,17 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
     stats = RunningStats(obs_dim)
     mean0 = torch.zeros(d, dtype=torch.float64)
     cov0 = cfg.sigma0**2 * torch.eye(d, dtype=torch.float64)
-    if algo == "CMA-ES":
-        searcher: Any = CMAES(mean0.numpy(), cfg.sigma0, k, run.seed)
-    elif algo == "MORE":
-        searcher = MORE(
-            mean0, cov0, eps=cfg.eps, beta=cfg.beta, ridge=cfg.more_ridge, seed=run.seed
-        )
-    else:
-        searcher = ProjectionPS(mean0, cov0, eps=cfg.eps, beta=cfg.beta, seed=run.seed)
+    searcher: Any = make_searcher(
+        algo,
+        mean0,
+        cov0,
+        eps=cfg.eps,
+        beta=cfg.beta,
+        more_ridge=cfg.more_ridge,
+        sigma0=cfg.sigma0,
+        population=k,
+        seed=run.seed,
+    )
     episodes, evals, train = [], [], []
     start = time.perf_counter()
 

@@ -53,3 +53,21 @@ def test_bad_config_raises():
         Config(functions=[25])
     with pytest.raises(ValueError, match="beta"):
         Config(beta=0.2)
+
+
+def test_every_searcher_is_built_and_unknown_names_are_refused():
+    import torch
+
+    from experiments.studies.searchers import SEARCHERS, make_searcher
+
+    mean, cov = torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    kw = {"eps": 0.1, "beta": 0.05, "more_ridge": 0.1, "sigma0": 1.0, "population": 5, "seed": 0}
+    steps = {}
+    for name in SEARCHERS:
+        searcher = make_searcher(name, mean, cov, **kw)
+        steps[name] = getattr(searcher, "step_size", None)
+    assert steps["ProjectionPS-CSA"] == steps["CAS-MORE"] == "csa"
+    assert steps["ProjectionPS"] == steps["MORE"] == "bound"
+    with pytest.raises(ValueError, match="algo must be one of"):
+        make_searcher("CMA", mean, cov, **kw)
+    assert Config(algos=["ProjectionPS-CSA", "CAS-MORE"]).algos == ["ProjectionPS-CSA", "CAS-MORE"]

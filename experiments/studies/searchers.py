@@ -1,0 +1,76 @@
+"""The direct-search methods the BBOB and linear-policy studies compare, built in one place.
+
+* ``ProjectionPS``: [`ProjectionPS`][rl.search.ProjectionPS] with KL <= eps and the entropy-loss
+  bound beta (Eqs. 2-4);
+* ``ProjectionPS-CSA``: the same with ``step_size="csa"``, the entropy set by cumulative
+  step-size adaptation inside the KL bound;
+* ``MORE``: [`MORE`][rl.search.MORE] with the same bounds and a ridge penalty;
+* ``CAS-MORE``: MORE with ``step_size="csa"`` (Hüttenrauch and Neumann, JMLR 2024, with the
+  entropy rule enforced inside the KL bound);
+* ``REPS``: [`REPS`][rl.search.REPS] with the KL bound alone;
+* ``CMA-ES``: [`CMAES`][experiments.tools.cma_es.CMAES], with neither bound.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+SEARCHERS: tuple[str, ...] = (
+    "ProjectionPS",
+    "ProjectionPS-CSA",
+    "MORE",
+    "CAS-MORE",
+    "REPS",
+    "CMA-ES",
+)
+"""Every searcher `make_searcher()` builds."""
+
+
+def make_searcher(
+    algo: str,
+    mean: torch.Tensor,
+    cov: torch.Tensor,
+    *,
+    eps: float,
+    beta: float,
+    more_ridge: float,
+    sigma0: float,
+    population: int,
+    seed: int,
+) -> Any:
+    """One searcher of `SEARCHERS` from ``N(mean, cov)``.
+
+    Args:
+        algo: its name.
+        mean: ``[d]`` or ``[B, d]`` (``CMA-ES``: ``[d]`` only).
+        cov: ``[d, d]`` or ``[B, d, d]`` (``CMA-ES`` starts from ``sigma0`` instead).
+        eps: the KL bound of every method but CMA-ES.
+        beta: the entropy-loss bound of ProjectionPS and MORE (unused by their ``-CSA``
+            variants, whose entropy rule replaces it).
+        more_ridge: MORE's ridge penalty.
+        sigma0: CMA-ES's initial step size.
+        population: CMA-ES's population (the others take K at each ``ask``).
+        seed: the sampler's seed.
+
+    Returns:
+        The searcher (ask/tell).
+
+    Raises:
+        ValueError: for a name not in `SEARCHERS`.
+    """
+    from experiments.tools.cma_es import CMAES
+    from rl.search import MORE, REPS, ProjectionPS
+
+    if algo == "CMA-ES":
+        return CMAES(mean.numpy(), sigma0, population, seed)
+    if algo in ("ProjectionPS", "ProjectionPS-CSA"):
+        step = "csa" if algo.endswith("-CSA") else "bound"
+        return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed, step_size=step)
+    if algo in ("MORE", "CAS-MORE"):
+        step = "csa" if algo == "CAS-MORE" else "bound"
+        return MORE(mean, cov, eps=eps, beta=beta, ridge=more_ridge, seed=seed, step_size=step)
+    if algo == "REPS":
+        return REPS(mean, cov, eps=eps, seed=seed)
+    raise ValueError(f"algo must be one of {list(SEARCHERS)}, got {algo!r}")
