@@ -1,5 +1,5 @@
 experiment: bbob
-algos: [ProjectionPS, MORE, REPS, CMA-ES]
+algos: [ProjectionPS, MORE, REPS, CMA-ES, ProjectionPS-CSA, CAS-MORE]
 dims: [2, 5, 10, 20]
 functions: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20,
   21, 22, 23, 24]
