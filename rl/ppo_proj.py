@@ -101,12 +101,16 @@ class TrustRegionUpdate:
     step: float
 
 
-def _take(data: Any, index: th.Tensor) -> Any:
-    """Rows ``index`` of a ``RolloutBufferSamples`` (or its dict-observation version)."""
-    fields = (
-        {k: v[index] for k, v in f.items()} if isinstance(f, dict) else f[index] for f in data
-    )
-    return type(data)(*fields)
+def _rows(obs: Any, index: th.Tensor | slice) -> Any:
+    """Rows ``index`` of observations (a tensor, or a dict of tensors)."""
+    return {k: v[index] for k, v in obs.items()} if isinstance(obs, dict) else obs[index]
+
+
+def _floats(values: list[Any]) -> list[float]:
+    """Python floats of scalar tensors (or floats), with one host sync for all of them."""
+    if values and isinstance(values[0], th.Tensor):
+        return th.stack(values).tolist()
+    return [float(v) for v in values]
 
 
 def _check_kl_bound(value: Any) -> float:
@@ -355,18 +359,27 @@ class PPOProj(PPOInq):
         }
         n = data.advantages.shape[0]
         discrete = isinstance(self.action_space, spaces.Discrete)
+        stop_early = self.target_kl is not None
         loss = th.zeros(())
         continue_training = True
+        # per-minibatch figures stay tensors until the end: one host sync per minibatch (the
+        # projection test) instead of six
+        pg, vf, ent, reg_log, clip_log = [], [], [], [], []
         for epoch in range(self.n_epochs):
-            approx_kls = []
+            approx_kls: list[Any] = []
             # NumPy's global state, as SB3's rollout buffer (seeded by set_random_seed)
             perm = th.as_tensor(np.random.permutation(n))  # noqa: NPY002
+            # the epoch's order, gathered once; a minibatch is then a slice of each field
+            obs_e = _rows(data.observations, perm)
+            actions_e = data.actions[perm]
+            taken_e = actions_e.long().flatten() if discrete else actions_e
+            old_values_e, old_log_prob_e = data.old_values[perm], data.old_log_prob[perm]
+            advantages_e, returns_e = data.advantages[perm], data.returns[perm]
+            rollout_e = index_params(rollout, perm)
             for start in range(0, n, self.batch_size):
-                idx = perm[start : start + self.batch_size]
-                mb = _take(data, idx)
-                q = index_params(rollout, idx)
-                actions = mb.actions.long().flatten() if discrete else mb.actions
-                values, raw = self._evaluate(mb.observations, actions)
+                mb = slice(start, start + self.batch_size)
+                q = index_params(rollout_e, mb)
+                values, raw = self._evaluate(_rows(obs_e, mb), taken_e[mb])
                 with th.no_grad():
                     active = family.outside(detach_params(raw), q, eps)
                 n_active = int(active.sum())
@@ -376,37 +389,39 @@ class PPOProj(PPOInq):
                     reg = family.kl(raw, detach_params(proj)).mean()
                 else:  # the projection is the identity and the regression term zero
                     proj, reg = raw, None
-                log_prob = family.log_prob(proj, mb.actions)
-                advantages = mb.advantages
+                log_prob = family.log_prob(proj, actions_e[mb])
+                advantages = advantages_e[mb]
                 if self.normalize_advantage and len(advantages) > 1:
                     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                log_ratio = log_prob - mb.old_log_prob
+                log_ratio = log_prob - old_log_prob_e[mb]
                 ratio = th.exp(log_ratio)
                 if clip_range is None:
                     policy_loss = -(advantages * ratio).mean()
-                    log["clip"].append(0.0)
                 else:
                     clipped = th.clamp(ratio, 1 - clip_range, 1 + clip_range)
                     policy_loss = -th.min(advantages * ratio, advantages * clipped).mean()
-                    log["clip"].append(float(((ratio - 1).abs() > clip_range).float().mean()))
+                    clip_log.append(((ratio - 1).abs() > clip_range).float().mean())
                 values = values.flatten()
                 if clip_range_vf is not None:
-                    values = mb.old_values + th.clamp(
-                        values - mb.old_values, -clip_range_vf, clip_range_vf
+                    old_values = old_values_e[mb]
+                    values = old_values + th.clamp(
+                        values - old_values, -clip_range_vf, clip_range_vf
                     )
-                value_loss = F.mse_loss(mb.returns, values)
+                value_loss = F.mse_loss(returns_e[mb], values)
                 entropy_loss = -family.entropy(proj).mean()
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
                 if reg is not None:
                     loss = loss + self.trust_region_coeff * reg
-                log["pg"].append(policy_loss.item())
-                log["value"].append(value_loss.item())
-                log["entropy"].append(entropy_loss.item())
-                log["reg"].append(0.0 if reg is None else reg.item())
+                pg.append(policy_loss.detach())
+                vf.append(value_loss.detach())
+                ent.append(entropy_loss.detach())
+                reg_log.append(loss.new_zeros(()) if reg is None else reg.detach())
                 with th.no_grad():
-                    approx_kl = float(th.mean(th.exp(log_ratio) - 1 - log_ratio))
+                    approx_kl = th.mean(th.exp(log_ratio) - 1 - log_ratio)
+                if stop_early:
+                    approx_kl = float(approx_kl)
                 approx_kls.append(approx_kl)
-                if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
+                if stop_early and approx_kl > 1.5 * self.target_kl:
                     continue_training = False
                     if self.verbose >= 1:
                         print(f"Early stopping at step {epoch}: approx_kl {approx_kl:.2f}")
@@ -415,10 +430,13 @@ class PPOProj(PPOInq):
                 loss.backward()
                 th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
                 policy.optimizer.step()
-            log["approx_kl"] = approx_kls
+            log["approx_kl"] = _floats(approx_kls)
             self._n_updates += 1
             if not continue_training:
                 break
+        log["pg"], log["value"], log["entropy"] = _floats(pg), _floats(vf), _floats(ent)
+        log["reg"] = _floats(reg_log)
+        log["clip"] = _floats(clip_log) if clip_range is not None else [0.0] * len(pg)
         return {
             "log": log,
             "loss": float(loss.item()),
