@@ -365,6 +365,8 @@ class PPOProj(PPOInq):
         # per-minibatch figures stay tensors until the end: one host sync per minibatch (the
         # projection test) instead of six
         pg, vf, ent, reg_log, clip_log = [], [], [], [], []
+        # what the projections need of q alone, once for all the minibatches
+        prepared = family.prepare(rollout, eps, beta)
         for epoch in range(self.n_epochs):
             approx_kls: list[Any] = []
             # NumPy's global state, as SB3's rollout buffer (seeded by set_random_seed)
@@ -375,7 +377,7 @@ class PPOProj(PPOInq):
             taken_e = actions_e.long().flatten() if discrete else actions_e
             old_values_e, old_log_prob_e = data.old_values[perm], data.old_log_prob[perm]
             advantages_e, returns_e = data.advantages[perm], data.returns[perm]
-            rollout_e = index_params(rollout, perm)
+            rollout_e = index_params(prepared, perm)
             for start in range(0, n, self.batch_size):
                 mb = slice(start, start + self.batch_size)
                 q = index_params(rollout_e, mb)
@@ -385,7 +387,7 @@ class PPOProj(PPOInq):
                 n_active = int(active.sum())
                 log["active"].append(n_active / active.numel())
                 if n_active:
-                    proj = family.project(raw, q, eps, beta, self.exact)
+                    proj = family.project_prepared(raw, q, eps, beta, self.exact)
                     reg = family.kl(raw, detach_params(proj)).mean()
                 else:  # the projection is the identity and the regression term zero
                     proj, reg = raw, None

@@ -37,6 +37,7 @@ from torch import Tensor
 from torch.distributions import MultivariateNormal, Normal
 
 from projection_layers import SoftmaxEntropyKLProjection
+from projection_layers._validation import as_bound, check_cholesky_diagonal, check_last_dim
 from projection_layers.functional import (
     LOG_2PI,
     entropy_kl_projection,
@@ -48,6 +49,7 @@ from projection_layers.functional import (
     gaussian_log_prob,
     kl_projection,
 )
+from projection_layers.kl import _dampen_diag, _eta2_entropy_kl, _eta2_kl
 
 __all__ = [
     "GaussianFamily",
@@ -99,6 +101,18 @@ class TrustRegionFamily:
         r"""The projection of p onto $\mathrm{KL}(\cdot\|q) \le \epsilon$,
         $\mathcal H \ge$ ``min_entropy``, per state (differentiable in p)."""
         raise NotImplementedError
+
+    def prepare(self, q: Params, eps: float, min_entropy: float) -> Params:
+        """q with what `project_prepared` needs of it alone, row by row (so that the rows of a
+        minibatch are `index_params` of it): computed once for the many projections onto the
+        same q. Its leading entries are q's own, for `kl`, `outside` and the like."""
+        return q
+
+    def project_prepared(
+        self, p: Params, prepared: Params, eps: float, min_entropy: float, exact: bool
+    ) -> Params:
+        """`project` onto the q of ``prepared`` (rows of `prepare`'s result), the same values."""
+        return self.project(p, prepared, eps, min_entropy, exact)
 
 
 def gaussian_trust_region(
@@ -221,6 +235,39 @@ class GaussianFamily(TrustRegionFamily):
 
     def project(self, p: Params, q: Params, eps: float, min_entropy: float, exact: bool) -> Params:
         return gaussian_trust_region(p[0], p[1], q[0], q[1], eps, min_entropy, exact)
+
+    def prepare(self, q: Params, eps: float, min_entropy: float) -> Params:
+        """For diagonal Gaussians: ``(mean, std, log std, beta_s, beta_s < eps)`` of q, with the
+        checks of `gaussian_trust_region()`'s layers on q's std done once here; other q as is."""
+        mean, std = q[:2]
+        if std.dim() != mean.dim():
+            return q
+        check_cholesky_diagonal("q_scale_tril (q's std)", std)
+        beta_rel = (gaussian_entropy_diag(std).detach() - min_entropy).clamp_min(0.0)
+        return mean, std, std.log(), beta_rel, beta_rel < eps
+
+    def project_prepared(
+        self, p: Params, prepared: Params, eps: float, min_entropy: float, exact: bool
+    ) -> Params:
+        """`gaussian_trust_region()` with q's parts from `prepare` (the layers' diagonal path,
+        without re-deriving and re-checking them per minibatch); mixed minibatches, where some
+        states take the paper's step and others the entropy step then the KL step, and full
+        covariances take `project`."""
+        if len(prepared) == 2:
+            return self.project(p, prepared, eps, min_entropy, exact)
+        q_mean, q_std, q_log_std, beta_rel, paper = prepared
+        n_paper = int(paper.sum())
+        if 0 < n_paper < paper.numel():
+            return self.project(p, (q_mean, q_std), eps, min_entropy, exact)
+        mean, param = p[0], p[1].log()
+        check_last_dim("mean_param", mean, q_mean.shape[-1])
+        check_last_dim("tril_param", param, q_mean.shape[-1], trailing=1)
+        eps_t = as_bound(eps, q_mean)
+        # Prop. 2 for H(q) - H(pi) <= beta_s, then the KL step: the paper's eta2 where
+        # beta_s < eps in every state, else eta2 = eps / KL (as gaussian_trust_region)
+        log_std = param + entropy_loss_shift(param, q_log_std, beta_rel).unsqueeze(-1)
+        rule = _eta2_entropy_kl if n_paper else _eta2_kl
+        return _dampen_diag(mean, log_std, q_mean, q_log_std, eps_t, rule, exact)
 
 
 class SoftmaxFamily(TrustRegionFamily):

@@ -431,3 +431,28 @@ def test_image_observations_train_and_the_shared_cnn_moves_with_the_policy():
     assert all(e["kl_max"] <= e["kl_bound"] for e in model.trust_region_history)
     assert "features_extractor.cnn.0.weight" in model._actor_names
     assert "value_net.weight" not in model._actor_names
+
+
+@pytest.mark.parametrize("min_entropy", [-20.0, 2.5, 100.0])
+def test_prepared_projection_matches_project(min_entropy: float) -> None:
+    """The per-iteration preparation of q changes no value of the Gaussian projection."""
+    from rl.trust_region import GaussianFamily, index_params
+
+    family = GaussianFamily()
+    gen = torch.Generator().manual_seed(0)
+    q = (torch.randn(96, 3, generator=gen), torch.rand(96, 3, generator=gen) + 0.2)
+    p = (
+        q[0] + 0.5 * torch.randn(96, 3, generator=gen),
+        q[1] * (0.5 + torch.rand(96, 3, generator=gen)),
+    )
+    prepared = family.prepare(q, 0.03, min_entropy)
+    for rows in (slice(0, 32), slice(32, 96)):
+        for exact in (False, True):
+            want = family.project(
+                index_params(p, rows), index_params(q, rows), 0.03, min_entropy, exact
+            )
+            got = family.project_prepared(
+                index_params(p, rows), index_params(prepared, rows), 0.03, min_entropy, exact
+            )
+            for w, g in zip(want, got, strict=True):
+                assert torch.equal(w, g)
