@@ -45,10 +45,10 @@ from projection_layers.functional import (
     gaussian_entropy,
     gaussian_entropy_diag,
     gaussian_kl,
-    gaussian_kl_diag,
     gaussian_log_prob,
     kl_projection,
 )
+from projection_layers.gaussian import cov_parts_log_std, mean_part_log_std
 from projection_layers.kl import _dampen_diag, _eta2_entropy_kl, _eta2_kl
 
 __all__ = [
@@ -210,7 +210,12 @@ class GaussianFamily(TrustRegionFamily):
 
     def kl(self, p: Params, q: Params) -> Tensor:
         if p[1].dim() == p[0].dim():
-            return gaussian_kl_diag(p[0], p[1], q[0], q[1])
+            # gaussian_kl_diag's parts, summed as they come (the same values, without its
+            # broadcast_shapes and expands, which cost more than the arithmetic here)
+            q_log_std = q[1].log()
+            mean_part = mean_part_log_std(p[0], q[0], q_log_std).to(p[0].dtype)
+            r, e = cov_parts_log_std(p[1].log(), q_log_std)
+            return mean_part + r + e
         return gaussian_kl(p[0], p[1], q[0], q[1])
 
     def entropy(self, p: Params) -> Tensor:

@@ -456,3 +456,17 @@ def test_prepared_projection_matches_project(min_entropy: float) -> None:
             )
             for w, g in zip(want, got, strict=True):
                 assert torch.equal(w, g)
+
+
+def test_gaussian_family_kl_matches_layer_kl() -> None:
+    """GaussianFamily.kl of diagonal Gaussians is gaussian_kl_diag, bit for bit."""
+    from projection_layers.functional import gaussian_kl_diag
+    from rl.trust_region import GaussianFamily
+
+    gen = torch.Generator().manual_seed(1)
+    p = (torch.randn(64, 4, generator=gen), torch.rand(64, 4, generator=gen) + 0.1)
+    q = (torch.randn(64, 4, generator=gen), torch.rand(64, 4, generator=gen) + 0.1)
+    assert torch.equal(GaussianFamily().kl(p, q), gaussian_kl_diag(*p, *q))
+    assert torch.equal(
+        GaussianFamily().kl(p, (q[0][:1], q[1][:1])), gaussian_kl_diag(*p, q[0][:1], q[1][:1])
+    )
