@@ -66,6 +66,8 @@ from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
 from rl.algos import PPOInq
+from rl.distributions import ProjectedDiagGaussianDistribution
+from rl.policies import ProjectedPolicyMixin
 from rl.trust_region import (
     Params,
     detach_params,
@@ -270,6 +272,23 @@ class PPOProj(PPOInq):
         else:
             latent_pi = policy.mlp_extractor.forward_actor(features[0])
             latent_vf = policy.mlp_extractor.forward_critic(features[1])
+        dist = policy.action_dist
+        log_std = getattr(policy, "log_std", None)
+        if (
+            type(dist) is ProjectedDiagGaussianDistribution
+            and type(policy)._get_action_dist_from_latent
+            is ProjectedPolicyMixin._get_action_dist_from_latent
+            and log_std is not None
+            and log_std.dim() == 1
+            and log_std.requires_grad
+            and th.is_grad_enabled()
+        ):
+            # what _get_action_dist_from_latent's proba_distribution computes (the same mean and
+            # projected std, with their graph), without building and validating a Normal per
+            # minibatch of which only these two tensors are read
+            mean = policy.action_net(latent_pi)
+            std = dist._projected_std(log_std, dist.projection.min_entropy)
+            return policy.value_net(latent_vf), (mean, std.expand_as(mean))
         dist = policy._get_action_dist_from_latent(latent_pi)
         return policy.value_net(latent_vf), self._family.params(dist)
 
