@@ -44,6 +44,7 @@ from projection_layers.functional import (
     entropy_loss_shift,
     gaussian_entropy,
     gaussian_entropy_diag,
+    gaussian_entropy_log_std,
     gaussian_kl,
     gaussian_log_prob,
     kl_projection,
@@ -249,7 +250,10 @@ class GaussianFamily(TrustRegionFamily):
             return q
         check_cholesky_diagonal("q_scale_tril (q's std)", std)
         beta_rel = (gaussian_entropy_diag(std).detach() - min_entropy).clamp_min(0.0)
-        return mean, std, std.log(), beta_rel, beta_rel < eps
+        log_std = std.log()
+        # the entropy step's target H(q) - beta_s, as entropy_loss_shift forms it
+        target = gaussian_entropy_log_std(log_std) - beta_rel
+        return mean, std, log_std, beta_rel, beta_rel < eps, target
 
     def project_prepared(
         self, p: Params, prepared: Params, eps: float, min_entropy: float, exact: bool
@@ -260,7 +264,7 @@ class GaussianFamily(TrustRegionFamily):
         covariances take `project`."""
         if len(prepared) == 2:
             return self.project(p, prepared, eps, min_entropy, exact)
-        q_mean, q_std, q_log_std, beta_rel, paper = prepared
+        q_mean, q_std, q_log_std, beta_rel, paper, target = prepared
         n_paper = int(paper.sum())
         if 0 < n_paper < paper.numel():
             return self.project(p, (q_mean, q_std), eps, min_entropy, exact)
@@ -270,7 +274,13 @@ class GaussianFamily(TrustRegionFamily):
         eps_t = as_bound(eps, q_mean)
         # Prop. 2 for H(q) - H(pi) <= beta_s, then the KL step: the paper's eta2 where
         # beta_s < eps in every state, else eta2 = eps / KL (as gaussian_trust_region)
-        log_std = param + entropy_loss_shift(param, q_log_std, beta_rel).unsqueeze(-1)
+        # (entropy_loss_shift's ops; where no state is below its target, which the acting
+        # policy's own entropy bound makes the common case, the shift is 0 with a 0 derivative
+        # and is left out)
+        h = gaussian_entropy_log_std(param) - target
+        log_std = param
+        if bool((h < 0).any()):
+            log_std = param + (th.relu(-h) / param.shape[-1]).unsqueeze(-1)
         rule = _eta2_entropy_kl if n_paper else _eta2_kl
         return _dampen_diag(mean, log_std, q_mean, q_log_std, eps_t, rule, exact)
 
