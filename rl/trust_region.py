@@ -37,17 +37,20 @@ from torch import Tensor
 from torch.distributions import MultivariateNormal, Normal
 
 from projection_layers import SoftmaxEntropyKLProjection
+from projection_layers._validation import as_bound, check_cholesky_diagonal, check_last_dim
 from projection_layers.functional import (
     LOG_2PI,
     entropy_kl_projection,
     entropy_loss_shift,
     gaussian_entropy,
     gaussian_entropy_diag,
+    gaussian_entropy_log_std,
     gaussian_kl,
-    gaussian_kl_diag,
     gaussian_log_prob,
     kl_projection,
 )
+from projection_layers.gaussian import cov_parts_log_std, mean_part_log_std
+from projection_layers.kl import _dampen_diag, _eta2_entropy_kl, _eta2_kl
 
 __all__ = [
     "GaussianFamily",
@@ -99,6 +102,18 @@ class TrustRegionFamily:
         r"""The projection of p onto $\mathrm{KL}(\cdot\|q) \le \epsilon$,
         $\mathcal H \ge$ ``min_entropy``, per state (differentiable in p)."""
         raise NotImplementedError
+
+    def prepare(self, q: Params, eps: float, min_entropy: float) -> Params:
+        """q with what `project_prepared` needs of it alone, row by row (so that the rows of a
+        minibatch are `index_params` of it): computed once for the many projections onto the
+        same q. Its leading entries are q's own, for `kl`, `outside` and the like."""
+        return q
+
+    def project_prepared(
+        self, p: Params, prepared: Params, eps: float, min_entropy: float, exact: bool
+    ) -> Params:
+        """`project` onto the q of ``prepared`` (rows of `prepare`'s result), the same values."""
+        return self.project(p, prepared, eps, min_entropy, exact)
 
 
 def gaussian_trust_region(
@@ -196,7 +211,12 @@ class GaussianFamily(TrustRegionFamily):
 
     def kl(self, p: Params, q: Params) -> Tensor:
         if p[1].dim() == p[0].dim():
-            return gaussian_kl_diag(p[0], p[1], q[0], q[1])
+            # gaussian_kl_diag's parts, summed as they come (the same values, without its
+            # broadcast_shapes and expands, which cost more than the arithmetic here)
+            q_log_std = q[1].log()
+            mean_part = mean_part_log_std(p[0], q[0], q_log_std).to(p[0].dtype)
+            r, e = cov_parts_log_std(p[1].log(), q_log_std)
+            return mean_part + r + e
         return gaussian_kl(p[0], p[1], q[0], q[1])
 
     def entropy(self, p: Params) -> Tensor:
@@ -221,6 +241,48 @@ class GaussianFamily(TrustRegionFamily):
 
     def project(self, p: Params, q: Params, eps: float, min_entropy: float, exact: bool) -> Params:
         return gaussian_trust_region(p[0], p[1], q[0], q[1], eps, min_entropy, exact)
+
+    def prepare(self, q: Params, eps: float, min_entropy: float) -> Params:
+        """For diagonal Gaussians: ``(mean, std, log std, beta_s, beta_s < eps)`` of q, with the
+        checks of `gaussian_trust_region()`'s layers on q's std done once here; other q as is."""
+        mean, std = q[:2]
+        if std.dim() != mean.dim():
+            return q
+        check_cholesky_diagonal("q_scale_tril (q's std)", std)
+        beta_rel = (gaussian_entropy_diag(std).detach() - min_entropy).clamp_min(0.0)
+        log_std = std.log()
+        # the entropy step's target H(q) - beta_s, as entropy_loss_shift forms it
+        target = gaussian_entropy_log_std(log_std) - beta_rel
+        return mean, std, log_std, beta_rel, beta_rel < eps, target
+
+    def project_prepared(
+        self, p: Params, prepared: Params, eps: float, min_entropy: float, exact: bool
+    ) -> Params:
+        """`gaussian_trust_region()` with q's parts from `prepare` (the layers' diagonal path,
+        without re-deriving and re-checking them per minibatch); mixed minibatches, where some
+        states take the paper's step and others the entropy step then the KL step, and full
+        covariances take `project`."""
+        if len(prepared) == 2:
+            return self.project(p, prepared, eps, min_entropy, exact)
+        q_mean, q_std, q_log_std, beta_rel, paper, target = prepared
+        n_paper = int(paper.sum())
+        if 0 < n_paper < paper.numel():
+            return self.project(p, (q_mean, q_std), eps, min_entropy, exact)
+        mean, param = p[0], p[1].log()
+        check_last_dim("mean_param", mean, q_mean.shape[-1])
+        check_last_dim("tril_param", param, q_mean.shape[-1], trailing=1)
+        eps_t = as_bound(eps, q_mean)
+        # Prop. 2 for H(q) - H(pi) <= beta_s, then the KL step: the paper's eta2 where
+        # beta_s < eps in every state, else eta2 = eps / KL (as gaussian_trust_region)
+        # (entropy_loss_shift's ops; where no state is below its target, which the acting
+        # policy's own entropy bound makes the common case, the shift is 0 with a 0 derivative
+        # and is left out)
+        h = gaussian_entropy_log_std(param) - target
+        log_std = param
+        if bool((h < 0).any()):
+            log_std = param + (th.relu(-h) / param.shape[-1]).unsqueeze(-1)
+        rule = _eta2_entropy_kl if n_paper else _eta2_kl
+        return _dampen_diag(mean, log_std, q_mean, q_log_std, eps_t, rule, exact)
 
 
 class SoftmaxFamily(TrustRegionFamily):
