@@ -72,3 +72,11 @@ def q_in_domain(q_mean, q_factor, diagonal):
     kappa, rho = resolution(q_factor.double(), q_mean.double())
     limit = condition_limit(q_factor.dtype)
     return bool((kappa <= limit).all() and (rho <= limit).all())
+
+
+def random_spd(gen: torch.Generator, d: int, log_cond: float = 0.0, dtype=torch.float64):
+    """A random symmetric positive definite ``[d, d]`` matrix with eigenvalues spread evenly in
+    log over ``exp(+-log_cond / 2)`` (condition number ``exp(log_cond)``), random eigenvectors."""
+    q, _ = torch.linalg.qr(torch.randn(d, d, generator=gen, dtype=dtype))
+    ev = torch.exp(torch.linspace(-log_cond / 2, log_cond / 2, d, dtype=dtype))
+    return q @ torch.diag(ev) @ q.T

@@ -11,15 +11,10 @@ from rl.search import MORE
 from rl.search.base import standardize
 from rl.search.more import fit_quadratic, more_dual, quadratic_features, quadratic_model
 from rl.search.samples import whiten
+from tests.gaussians import random_spd
 
 torch.set_num_threads(1)
 f64 = torch.float64
-
-
-def _random_spd(gen, d, log_cond=0.0):
-    q, _ = torch.linalg.qr(torch.randn(d, d, generator=gen, dtype=f64))
-    ev = torch.exp(torch.linspace(-log_cond / 2, log_cond / 2, d, dtype=f64))
-    return q @ torch.diag(ev) @ q.T
 
 
 def test_features_count_cross_terms_once():
@@ -44,7 +39,7 @@ def test_recovers_a_known_quadratic(d):
     r = torch.randn(d, generator=gen, dtype=f64)
     r0 = torch.randn((), generator=gen, dtype=f64)
     q_mean = 3 * torch.randn(d, generator=gen, dtype=f64)
-    q_cov = 0.2 * _random_spd(gen, d, log_cond=3.0)
+    q_cov = 0.2 * random_spd(gen, d, log_cond=3.0)
     algo = MORE(q_mean, q_cov, seed=0)
     theta = algo.ask(10 * d * d)
     returns = (theta @ big_r * theta).sum(-1) + theta @ r + r0
@@ -185,7 +180,7 @@ def test_bounds_always_hold(seed, d, k, log_cond, log_scale, eps, beta_frac, rid
     gen = torch.Generator().manual_seed(seed)
     beta = beta_frac * eps
     mean = 10**log_scale * torch.randn(2, d, generator=gen, dtype=f64)
-    cov = 10 ** (2 * log_scale) * torch.stack([_random_spd(gen, d, log_cond) for _ in range(2)])
+    cov = 10 ** (2 * log_scale) * torch.stack([random_spd(gen, d, log_cond) for _ in range(2)])
     algo = MORE(mean, cov, eps=eps, beta=beta, seed=seed, ridge=ridge)
     for _ in range(3):
         theta = algo.ask(k)

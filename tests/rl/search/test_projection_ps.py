@@ -8,15 +8,10 @@ from torch.distributions import MultivariateNormal
 
 from rl.search import ProjectionPS
 from rl.search.base import standardize
+from tests.gaussians import random_spd
 
 torch.set_num_threads(1)
 f64 = torch.float64
-
-
-def _random_spd(gen, d, log_cond=0.0):
-    q, _ = torch.linalg.qr(torch.randn(d, d, generator=gen, dtype=f64))
-    ev = torch.exp(torch.linspace(-log_cond / 2, log_cond / 2, d, dtype=f64))
-    return q @ torch.diag(ev) @ q.T
 
 
 def _returns(kind, theta, gen):
@@ -49,7 +44,7 @@ def test_bounds_always_hold(seed, d, k, log_cond, log_scale, eps, beta_frac, lr,
     gen = torch.Generator().manual_seed(seed)
     beta = beta_frac * eps
     mean = 10**log_scale * torch.randn(2, d, generator=gen, dtype=f64)
-    cov = 10 ** (2 * log_scale) * torch.stack([_random_spd(gen, d, log_cond) for _ in range(2)])
+    cov = 10 ** (2 * log_scale) * torch.stack([random_spd(gen, d, log_cond) for _ in range(2)])
     algo = ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed, lr=lr, steps=15)
     for _ in range(2):
         theta = algo.ask(k)

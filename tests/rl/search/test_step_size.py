@@ -11,15 +11,10 @@ from hypothesis import strategies as st
 from projection_layers.functional import entropy_change_limits
 from rl.search import MORE, ProjectionPS
 from rl.search.base import CumulativeStepSize, rank_utilities
+from tests.gaussians import random_spd
 
 torch.set_num_threads(1)
 f64 = torch.float64
-
-
-def _random_spd(gen, d, log_cond=0.0):
-    q, _ = torch.linalg.qr(torch.randn(d, d, generator=gen, dtype=f64))
-    ev = torch.exp(torch.linspace(-log_cond / 2, log_cond / 2, d, dtype=f64))
-    return q @ torch.diag(ev) @ q.T
 
 
 def _returns(kind, theta, gen):
@@ -61,7 +56,7 @@ def test_projection_ps_csa_bounds_hold(
 ):
     gen = torch.Generator().manual_seed(seed)
     mean = 10**log_scale * torch.randn(2, d, generator=gen, dtype=f64)
-    cov = 10 ** (2 * log_scale) * torch.stack([_random_spd(gen, d, log_cond) for _ in range(2)])
+    cov = 10 ** (2 * log_scale) * torch.stack([random_spd(gen, d, log_cond) for _ in range(2)])
     algo = ProjectionPS(
         mean,
         cov,
@@ -96,7 +91,7 @@ def test_projection_ps_csa_bounds_hold(
 def test_cas_more_bounds_hold(seed, d, k, log_cond, log_scale, eps, band, gain, kind):
     gen = torch.Generator().manual_seed(seed)
     mean = 10**log_scale * torch.randn(3, d, generator=gen, dtype=f64)
-    cov = 10 ** (2 * log_scale) * torch.stack([_random_spd(gen, d, log_cond) for _ in range(3)])
+    cov = 10 ** (2 * log_scale) * torch.stack([random_spd(gen, d, log_cond) for _ in range(3)])
     algo = MORE(mean, cov, eps=eps, seed=seed, step_size="csa", csa_band=band, csa_gain=gain)
     for _ in range(5):
         theta = algo.ask(k)
