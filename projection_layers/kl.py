@@ -582,11 +582,11 @@ def scale_kl(entropy_loss: float | Tensor, d: int) -> float | Tensor:
 
 
 def entropy_change_limits(kl: float, d: int) -> tuple[float, float]:
-    r"""The entropy losses $\Delta_- < 0 < \Delta_+$ with `scale_kl()` $= $ ``kl``: the
+    r"""The entropy losses $\Delta_- < 0 < \Delta_+$ at which `scale_kl()` equals ``kl``: the
     widest entropy change that a Gaussian within $\mathrm{KL} \le$ ``kl`` of q can have.
 
     The KL step of `entropy_band_kl_projection()` needs $c_\Delta < \epsilon$ at both ends
-    of its band; a band inside $[\Delta_-, \Delta_+]$ of ``kl`` $= \kappa\epsilon$,
+    of its band; a band inside $[\Delta_-, \Delta_+]$ of ``kl`` equal to $\kappa\epsilon$,
     $\kappa < 1$, leaves $(1-\kappa)\epsilon$ for the mean and the shape.
 
     Args:
