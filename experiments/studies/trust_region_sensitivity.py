@@ -180,7 +180,7 @@ def _finals(group: _Cells, cell: tuple[float, int], env: str, algo: str) -> list
 
 
 def _returns_text(cfg: Config, group: _Cells, env: str, cells: list[tuple[float, int]]) -> str:
-    from experiments.studies.statistics import compare, interquartile_means
+    from experiments.studies.statistics import interquartile_means
 
     headers = ["cell", *(f"{a}: IQM [95% CI] (n)" for a in cfg.algos)]
     pairs = [(x, y) for x in cfg.algos for y in cfg.algos if x != y and y in variant(x).baselines]
@@ -198,18 +198,11 @@ def _returns_text(cfg: Config, group: _Cells, env: str, cells: list[tuple[float,
             ((p, lo, hi),) = interquartile_means({algo: [finals]}, cfg.bootstrap_reps)[algo]
             row.append(f"{p:.0f} [{lo:.0f}, {hi:.0f}] (n={len(finals)})")
         for x, y in pairs:
-            row.append(_probability(cfg, {x: _finals(group, cell, env, x)}, y, group, cell, env))
+            pair = (_finals(group, cell, env, x), _finals(group, cell, env, y))
+            row.append(_probability(cfg, *pair))
         for algo in cfg.algos:
-            if cell == base:
-                row.append("(base)")
-                continue
-            scores = {"base": [_finals(group, base, env, algo)]}
-            scores["cell"] = [_finals(group, cell, env, algo)]
-            if not (scores["base"][0] and scores["cell"][0]):
-                row.append("n/a")
-                continue
-            (c,) = compare(scores, [("base", "cell")], reps=cfg.bootstrap_reps)
-            row.append(f"{c.probability:.2f} [{c.low:.2f}, {c.high:.2f}]")
+            pair = (_finals(group, base, env, algo), _finals(group, cell, env, algo))
+            row.append("(base)" if cell == base else _probability(cfg, *pair))
         rows.append(row)
     return (
         f"\n### {env}: final return (mean of the last {cfg.final_window} iterations)\n\n"
@@ -221,16 +214,13 @@ def _returns_text(cfg: Config, group: _Cells, env: str, cells: list[tuple[float,
     )
 
 
-def _probability(
-    cfg: Config, x: dict[str, list[float]], y: str, group: _Cells, cell: tuple[float, int], env: str
-) -> str:
+def _probability(cfg: Config, x: list[float], y: list[float]) -> str:
+    """P(a run of x ends above a run of y) with its stratified-bootstrap interval, as text."""
     from experiments.studies.statistics import compare
 
-    (name,) = x
-    scores = {name: [x[name]], y: [_finals(group, cell, env, y)]}
-    if not (scores[name][0] and scores[y][0]):
+    if not (x and y):
         return "n/a"
-    (c,) = compare(scores, [(name, y)], reps=cfg.bootstrap_reps)
+    (c,) = compare({"x": [x], "y": [y]}, [("x", "y")], reps=cfg.bootstrap_reps)
     return f"{c.probability:.2f} [{c.low:.2f}, {c.high:.2f}]"
 
 
