@@ -1,18 +1,17 @@
 # Where a hard trust region should pay: PPO and PPO-Proj on Hopper-v5 with larger steps, 3 seeds
 # per cell, 200k steps per run (experiments/studies/trust_region_sensitivity.py). Cells:
-# learning rate x1, x3, x10 with 10 epochs per rollout; the rest is the Appendix B setting
-# (rl-zoo3's MuJoCo PPO, VecNormalize, PPO-Proj's defaults). 18 runs of 6-17 min each on one
-# CPU core (about 3 worker-hours on a shared machine): run it in the background and commit the
-# records in results/trust_region_sensitivity/runs/ as they finish. More epochs per rollout
-# are one more cell, e.g. cells=[[1,10],[3,10],[10,10],[1,30]] (a 30-epoch run costs about
-# twice a 10-epoch one).
+# learning rate x1, x3, x10 with 10 epochs per rollout, and x1 with 30 epochs; the rest is the
+# Appendix B setting (rl-zoo3's MuJoCo PPO, VecNormalize, PPO-Proj's defaults). 24 runs of 6-17
+# min each on one CPU core (a 30-epoch run about twice a 10-epoch one; about 4 worker-hours on
+# a shared machine): run it in the background and commit the records in
+# results/trust_region_sensitivity/runs/ as they finish.
 #   python -m experiments configs/trust_region_sensitivity.yaml --workers 2
 #   python -m experiments configs/trust_region_sensitivity.yaml --report-only
 experiment: trust_region_sensitivity
 envs: [Hopper-v5]
 algos: [PPO, PPO-Proj]
 seeds: [0, 1, 2]
-cells: [[1, 10], [3, 10], [10, 10]]
+cells: [[1, 10], [3, 10], [10, 10], [1, 30]]
 total_timesteps: 200000
 ppo:
   n_envs: 1
