@@ -70,7 +70,7 @@ class Config:
     envs: list[str] = field(default_factory=lambda: ["Hopper-v5"])
     algos: list[str] = field(default_factory=lambda: ["PPO", "PPO-Proj"])
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    cells: list[list[float]] = field(default_factory=lambda: [[1, 10], [3, 10], [10, 10]])
+    cells: list[list[float]] = field(default_factory=lambda: [[1, 10], [3, 10], [10, 10], [1, 30]])
     total_timesteps: int = 200_000
     ppo: dict[str, Any] = field(default_factory=appendix_b._zoo_ppo)
     ppo_proj: dict[str, Any] = field(default_factory=dict)
