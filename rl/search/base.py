@@ -368,6 +368,17 @@ class CumulativeStepSize:
         target = (-self.gain * (self.ratio() - 1.0)).clamp(lo, hi)
         return target, (target - self.band).clamp_min(lo), (target + self.band).clamp_max(hi)
 
+    def diagnostics(self) -> dict[str, Tensor]:
+        """`band_for_update()` and `ratio()` under the names of a searcher's ``last_info``:
+        ``entropy_target``, ``entropy_low``, ``entropy_high``, ``csa_ratio``."""
+        target, low, high = self.band_for_update()
+        return {
+            "entropy_target": target,
+            "entropy_low": low,
+            "entropy_high": high,
+            "csa_ratio": self.ratio(),
+        }
+
     def step(self, q_mean: Tensor, q_tril: Tensor, new_mean: Tensor) -> None:
         """Add the update's mean step ``q_mean -> new_mean`` (``[B, d]``) to the path."""
         cov = q_tril @ q_tril.mT

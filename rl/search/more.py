@@ -441,14 +441,8 @@ class MORE(SearchDistribution):
         rt = (vecs.mT @ small_r.unsqueeze(-1)).squeeze(-1)
         extra: dict[str, Tensor] = {}
         if self.csa is not None:
-            target, low, high = self.csa.band_for_update()
-            self._low, self._high = low, high
-            extra = {
-                "entropy_target": target,
-                "entropy_low": low,
-                "entropy_high": high,
-                "csa_ratio": self.csa.ratio(),
-            }
+            extra = self.csa.diagnostics()
+            self._low, self._high = extra["entropy_low"], extra["entropy_high"]
         w, w_feasible, iters = solve_more_dual(
             rho, rt, self.eps, self._inner_beta(), self.tol, self.max_iter, self._inner_low()
         )

@@ -215,13 +215,8 @@ class ProjectionPS(SearchDistribution):
         opt = self._make_optimizer([mean_p, tril_p])
         extra: dict[str, Tensor] = {}
         if self.csa is not None:
-            target, low, high = self.csa.band_for_update()
-            extra = {
-                "entropy_target": target,
-                "entropy_low": low,
-                "entropy_high": high,
-                "csa_ratio": self.csa.ratio(),
-            }
+            extra = self.csa.diagnostics()
+            low, high = extra["entropy_low"], extra["entropy_high"]
 
             def project(mp: Tensor, tp: Tensor) -> tuple[Tensor, Tensor]:
                 return entropy_band_kl_projection(mp, tp, zero, eye, self.eps, low, high)

@@ -12,6 +12,7 @@ from rl.search.base import standardize
 from rl.search.more import fit_quadratic, more_dual, quadratic_features, quadratic_model
 from rl.search.samples import whiten
 from tests.gaussians import random_spd
+from tests.rl.search.returns import sample_returns
 
 torch.set_num_threads(1)
 f64 = torch.float64
@@ -148,22 +149,6 @@ def test_constant_returns_keep_q():
 OBJECTIVES = ["quadratic", "linear", "noise", "heavy", "bumpy", "ties"]
 
 
-def _returns(kind, theta, gen):
-    d = theta.shape[-1]
-    if kind == "quadratic":
-        a = torch.randn(d, d, generator=gen, dtype=f64)
-        return -(theta @ (a @ a.T) * theta).sum(-1) + theta.sum(-1)
-    if kind == "linear":
-        return theta @ torch.randn(d, generator=gen, dtype=f64)
-    if kind == "noise":
-        return torch.randn(theta.shape[:-1], generator=gen, dtype=f64)
-    if kind == "heavy":
-        return torch.exp(4 * torch.randn(theta.shape[:-1], generator=gen, dtype=f64))
-    if kind == "bumpy":
-        return torch.sin(3 * theta).sum(-1) + 0.1 * theta.square().sum(-1)
-    return torch.randint(0, 2, theta.shape[:-1], generator=gen).to(f64)
-
-
 @given(
     seed=st.integers(0, 2**31 - 1),
     d=st.integers(2, 10),
@@ -184,7 +169,7 @@ def test_bounds_always_hold(seed, d, k, log_cond, log_scale, eps, beta_frac, rid
     algo = MORE(mean, cov, eps=eps, beta=beta, seed=seed, ridge=ridge)
     for _ in range(3):
         theta = algo.ask(k)
-        info = algo.tell(theta, _returns(kind, theta / 10**log_scale, gen))
+        info = algo.tell(theta, sample_returns(kind, theta / 10**log_scale, gen))
         assert bool((info["kl"] <= eps + 1e-4).all()), info["kl"]
         assert bool((info["entropy_loss"] <= beta + 1e-6).all()), info["entropy_loss"]
         assert bool(torch.isfinite(algo.mean).all()) and bool(torch.isfinite(algo.cov).all())

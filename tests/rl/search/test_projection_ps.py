@@ -9,23 +9,10 @@ from torch.distributions import MultivariateNormal
 from rl.search import ProjectionPS
 from rl.search.base import standardize
 from tests.gaussians import random_spd
+from tests.rl.search.returns import sample_returns
 
 torch.set_num_threads(1)
 f64 = torch.float64
-
-
-def _returns(kind, theta, gen):
-    d = theta.shape[-1]
-    if kind == "quadratic":
-        a = torch.randn(d, d, generator=gen, dtype=f64)
-        return -(theta @ (a @ a.T) * theta).sum(-1) + theta.sum(-1)
-    if kind == "linear":
-        return theta @ torch.randn(d, generator=gen, dtype=f64)
-    if kind == "noise":
-        return torch.randn(theta.shape[:-1], generator=gen, dtype=f64)
-    if kind == "heavy":
-        return torch.exp(4 * torch.randn(theta.shape[:-1], generator=gen, dtype=f64))
-    return torch.randint(0, 2, theta.shape[:-1], generator=gen).to(f64)
 
 
 @given(
@@ -48,7 +35,7 @@ def test_bounds_always_hold(seed, d, k, log_cond, log_scale, eps, beta_frac, lr,
     algo = ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed, lr=lr, steps=15)
     for _ in range(2):
         theta = algo.ask(k)
-        info = algo.tell(theta, _returns(kind, theta / 10**log_scale, gen))
+        info = algo.tell(theta, sample_returns(kind, theta / 10**log_scale, gen))
         assert bool((info["kl"] <= eps + 1e-4).all()), info["kl"]
         assert bool((info["entropy_loss"] <= beta + 1e-6).all()), info["entropy_loss"]
         assert bool((info["surrogate_gain"] >= 0).all())
@@ -81,7 +68,7 @@ def test_uses_the_kl_budget_on_a_linear_objective():
     assert float(info["kl"].min()) > 0.095
 
 
-def test_invariant_to_affine_transformations_of_the_returns():
+def test_invariant_to_affine_transformations_of_thesample_returns():
     gen = torch.Generator().manual_seed(2)
     theta_q = torch.randn(2, 8, 3, generator=gen, dtype=f64)
     returns = torch.randn(2, 8, generator=gen, dtype=f64)

@@ -12,23 +12,10 @@ from projection_layers.functional import entropy_change_limits
 from rl.search import MORE, ProjectionPS
 from rl.search.base import CumulativeStepSize, rank_utilities
 from tests.gaussians import random_spd
+from tests.rl.search.returns import sample_returns
 
 torch.set_num_threads(1)
 f64 = torch.float64
-
-
-def _returns(kind, theta, gen):
-    d = theta.shape[-1]
-    if kind == "quadratic":
-        a = torch.randn(d, d, generator=gen, dtype=f64)
-        return -(theta @ (a @ a.T) * theta).sum(-1) + theta.sum(-1)
-    if kind == "linear":
-        return 1e3 * theta @ torch.randn(d, generator=gen, dtype=f64)
-    if kind == "noise":
-        return torch.randn(theta.shape[:-1], generator=gen, dtype=f64)
-    if kind == "heavy":
-        return torch.exp(4 * torch.randn(theta.shape[:-1], generator=gen, dtype=f64))
-    return torch.randint(0, 2, theta.shape[:-1], generator=gen).to(f64)
 
 
 def _check_update(info, eps, slack):
@@ -48,7 +35,7 @@ def _check_update(info, eps, slack):
     band=st.sampled_from([0.0, 0.05, 1.0]),
     gain=st.sampled_from([0.3, 1.0, 10.0]),
     rank=st.booleans(),
-    kind=st.sampled_from(["quadratic", "linear", "noise", "heavy", "ties"]),
+    kind=st.sampled_from(["quadratic", "large_linear", "noise", "heavy", "ties"]),
 )
 @settings(max_examples=30, deadline=None)
 def test_projection_ps_csa_bounds_hold(
@@ -71,7 +58,7 @@ def test_projection_ps_csa_bounds_hold(
     )
     for _ in range(3):
         theta = algo.ask(k)
-        info = algo.tell(theta, _returns(kind, theta / 10**log_scale, gen))
+        info = algo.tell(theta, sample_returns(kind, theta / 10**log_scale, gen))
         _check_update(info, eps, 1e-6 * max(1.0, eps))
         assert bool((info["surrogate_gain"] >= 0).all())
 
@@ -85,7 +72,7 @@ def test_projection_ps_csa_bounds_hold(
     eps=st.floats(0.01, 2.0),
     band=st.sampled_from([0.0, 0.05, 1.0]),
     gain=st.sampled_from([0.3, 1.0, 10.0]),
-    kind=st.sampled_from(["quadratic", "linear", "noise", "heavy", "ties"]),
+    kind=st.sampled_from(["quadratic", "large_linear", "noise", "heavy", "ties"]),
 )
 @settings(max_examples=60, deadline=None)
 def test_cas_more_bounds_hold(seed, d, k, log_cond, log_scale, eps, band, gain, kind):
@@ -95,7 +82,7 @@ def test_cas_more_bounds_hold(seed, d, k, log_cond, log_scale, eps, band, gain, 
     algo = MORE(mean, cov, eps=eps, seed=seed, step_size="csa", csa_band=band, csa_gain=gain)
     for _ in range(5):
         theta = algo.ask(k)
-        info = algo.tell(theta, _returns(kind, theta / 10**log_scale, gen))
+        info = algo.tell(theta, sample_returns(kind, theta / 10**log_scale, gen))
         _check_update(info, eps, 1e-12)
 
 
@@ -204,7 +191,7 @@ def test_gradient_start_keeps_the_bounds_and_moves_the_mean_at_once(step_size):
     )
     for _ in range(5):
         theta = algo.ask(8)
-        info = algo.tell(theta, _returns("linear", theta, gen))
+        info = algo.tell(theta, sample_returns("large_linear", theta, gen))
         assert info["kl"] <= 0.1 + 1e-9
         if step_size == "bound":
             assert info["entropy_loss"] <= 0.05 + 1e-9
