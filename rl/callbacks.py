@@ -79,6 +79,7 @@ from rl.distributions import ProjectedDistribution
 from rl.policies import ProjectedPolicyMixin
 
 __all__ = [
+    "DRIFT_KEYS",
     "EntropyMetricsCallback",
     "EntropyScheduleCallback",
     "LinearEntropySchedule",
@@ -208,7 +209,8 @@ _LOGGED = (
 """History entries that also go to SB3's logger as ``policy/<key>``."""
 
 
-_DRIFT = ("kl_next_mean", "kl_next_p99", "kl_next_max")
+DRIFT_KEYS = ("kl_next_mean", "kl_next_p99", "kl_next_max")
+"""The history entries of the drift (2), in the order mean, 99th percentile, max."""
 
 _ACTING_STATES: weakref.WeakKeyDictionary[Any, dict[str, th.Tensor]] = weakref.WeakKeyDictionary()
 """Model -> the ``state_dict`` of the policy that collected its last rollout (for
@@ -336,7 +338,7 @@ class EntropyMetricsCallback(BaseCallback):
         previous = _ACTING_STATES.get(self.model)
         current = {k: v.detach().clone() for k, v in policy.state_dict().items()}
         _ACTING_STATES[self.model] = current
-        out: dict[str, float | None] = dict.fromkeys(_DRIFT, None)
+        out: dict[str, float | None] = dict.fromkeys(DRIFT_KEYS, None)
         try:
             family = family_of(dist)
         except ValueError:

@@ -48,7 +48,9 @@ Metrics (SB3's logger, hence TensorBoard, as ``trust_region/<key>``; and `trust_
 All per-state KLs are $\mathrm{KL}(\pi_{new}(\cdot|s)\|\pi_{old}(\cdot|s))$ of the whole action
 distribution. (1) over the states of the rollout the update was trained on. (2) the policy that
 collected this rollout against the one that collected the last, on this rollout's states, which
-the last update did not see: what a user of the trust region observes.
+the last update did not see: what a user of the trust region observes (measured by
+[`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallback] as for any algorithm, and also
+logged as ``policy/kl_next_*``).
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
 from rl.algos import PPOInq
+from rl.callbacks import DRIFT_KEYS
 from rl.distributions import ProjectedDiagGaussianDistribution
 from rl.policies import ProjectedPolicyMixin
 from rl.trust_region import (
@@ -195,7 +198,6 @@ class PPOProj(PPOInq):
         self.trust_region_history: list[dict[str, float]] = []
         self.last_update: TrustRegionUpdate | None = None
         self._actor_names: list[str] | None = None
-        self._previous: tuple[list[th.Tensor], float] | None = None
         if len(args) < 7:  # clip_range is PPO's 7th positional argument after env
             kwargs.setdefault("clip_range", None)
         super().__init__(policy, env, *args, **kwargs)
@@ -212,7 +214,7 @@ class PPOProj(PPOInq):
         self._family = family_of(self.policy.action_dist)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "last_update", "_previous", "_family"]
+        return [*super()._excluded_save_params(), "last_update", "_family"]
 
     def learn(  # type: ignore[override]
         self,
@@ -224,8 +226,6 @@ class PPOProj(PPOInq):
         progress_bar: bool = False,
     ) -> PPOProj:
         """SB3's ``learn`` with the entropy schedule callback in front of ``callback``."""
-        if reset_num_timesteps:
-            self._previous = None
         return super().learn(
             total_timesteps,
             callback=callback,
@@ -309,8 +309,10 @@ class PPOProj(PPOInq):
         rollout = self._acting_params(obs)
         actor = self._actor_parameters(obs)
         theta_old = [p.detach().clone() for p in actor]
-        stats = self._next_rollout_kl(obs, rollout, actor)
-        self._previous = (theta_old, beta)
+        # how far the acting policy moved on this rollout's states, as the metrics callback
+        # measured it at the rollout's end (for every algorithm alike)
+        drift = self.entropy_history[-1] if self.entropy_history else {}
+        stats = {k: float(drift[k]) for k in DRIFT_KEYS if drift.get(k) is not None}
         beta_next = self._next_bound()
         # what the schedule's step alone does to the rollout policy (0 when the bound stays)
         kl_schedule = 0.0
@@ -333,34 +335,6 @@ class PPOProj(PPOInq):
         stats["kl_max_schedule"] = kl_schedule
         stats.update(losses["trust_region"])
         self._log(losses, stats)
-
-    def _next_rollout_kl(
-        self, obs: Any, rollout: Params, actor: list[th.nn.Parameter]
-    ) -> dict[str, float]:
-        """KL(acting policy of this rollout || that of the last one) on this rollout's states."""
-        if self._previous is None:
-            return {}
-        theta_prev, beta_prev = self._previous
-        policy = self.policy
-        beta_now = policy.min_entropy
-        saved = [p.detach().clone() for p in actor]
-        try:
-            with th.no_grad():
-                for p, old in zip(actor, theta_prev, strict=True):
-                    p.copy_(old)
-            policy.min_entropy = beta_prev
-            previous = self._acting_params(obs)
-        finally:
-            with th.no_grad():
-                for p, now in zip(actor, saved, strict=True):
-                    p.copy_(now)
-            policy.min_entropy = beta_now
-        kl = self._family.kl(_wide(rollout), _wide(previous))
-        return {
-            "kl_next_max": float(kl.max()),
-            "kl_next_p99": float(th.quantile(kl, 0.99)),
-            "kl_next_mean": float(kl.mean()),
-        }
 
     def _epochs(self, data: Any, rollout: Params, eps: float, beta: float) -> dict[str, Any]:
         """PPO's epochs of minibatch updates, with the surrogate on the projected policy."""

@@ -31,7 +31,6 @@ __all__ = [
     "CHECKPOINT_ITERATIONS",
     "VARIANTS",
     "VARIANT_NAMES",
-    "DRIFT_KEYS",
     "drift_rows",
     "ppo_proj_kl_bound",
     "worst_iteration",
@@ -442,11 +441,6 @@ def final_value(curve: list[float], window: int) -> float:
     return sum(tail) / len(tail) if tail else math.nan
 
 
-DRIFT_KEYS: tuple[str, ...] = ("kl_next_mean", "kl_next_p99", "kl_next_max")
-"""Per-iteration record lists of how far the acting policy moved per state (see
-[`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallback]): mean, 99th percentile, max."""
-
-
 def ppo_proj_kl_bound(proj_kwargs: dict[str, Any]) -> float:
     """``PPO-Proj``'s ``kl_bound`` with these extra keyword arguments: theirs, else
     [`PPOProj`][rl.ppo_proj.PPOProj]'s default."""
@@ -468,8 +462,12 @@ def worst_iteration(results: list[dict[str, Any]], key: str, scale: float = 1.0)
 
 def drift_rows(groups: dict[str, list[dict[str, Any]]], eps: float) -> list[list[str]]:
     """Rows ``[label, mean, 99th percentile, max]`` of a drift table: for each group of runs,
-    each run's worst iteration of the `DRIFT_KEYS` as multiples of ``eps``, joined per seed
-    (``0.41 / 0.52 / 0.38``); groups whose runs have no drift record are left out."""
+    each run's worst iteration of the drift (``kl_next_mean``, ``_p99``, ``_max``; see
+    [`EntropyMetricsCallback`][rl.callbacks.EntropyMetricsCallback]) as multiples of ``eps``,
+    joined per seed (``0.41 / 0.52 / 0.38``); groups whose runs have no drift record are left
+    out."""
+    from rl.callbacks import DRIFT_KEYS
+
     rows = []
     for label, results in groups.items():
         cells = [worst_iteration(results, key, eps) for key in DRIFT_KEYS]
