@@ -7,7 +7,6 @@ maximisation of f∘g by plain autograd. This implements R. Akrour, J. Peters an
 """
 
 from . import functional
-from ._validation import set_validate_args
 from .modules import (
     BernoulliEntropyProjection,
     GaussianEntropyKLProjection,
@@ -16,6 +15,7 @@ from .modules import (
     SoftmaxEntropyProjection,
 )
 from .softmax_kl import SoftmaxEntropyKLProjection
+from .validation import set_validate_args
 
 __version__ = "0.1.0"
 

@@ -10,7 +10,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from ._validation import is_plain_eager
+from .validation import is_plain_eager
 
 NEWTON_STEPS: dict[str, dict[torch.dtype, int]] = {
     "softmax": {torch.float64: 5, torch.float32: 3},

@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from ._validation import _can_inspect, is_plain_eager
+from .validation import _can_inspect, is_plain_eager
 
 Projection = Callable[..., tuple[Tensor, Tensor]]
 """``fn(logits, beta, sizes, allowed) -> (log_probs, weight)``: a soft-max projection on logits

@@ -19,8 +19,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._validation import as_bound, check_finite_bound, check_log_std, rounding_slack
 from .gaussian import gaussian_entropy, gaussian_entropy_diag, gaussian_entropy_log_std
+from .validation import as_bound, check_finite_bound, check_log_std, rounding_slack
 
 
 def entropy_shift(

@@ -33,6 +33,7 @@ from .kl import (
     entropy_kl_projection,
     kl_feasible,
     kl_projection,
+    kl_step_diag,
     scale_kl,
 )
 from .softmax import (
@@ -85,6 +86,7 @@ __all__ = [
     "kl_parts_diag",
     "kl_parts_log_std",
     "kl_projection",
+    "kl_step_diag",
     "scale_kl",
     "softmax_entropy",
     "softmax_entropy_feasible",

@@ -120,7 +120,15 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._numerics import bracketed_newton, log_floor, logaddexp, newton_steps, on_rows
-from ._validation import (
+from .entropy import entropy_band_shift, entropy_loss_shift
+from .gaussian import (
+    cov_parts_log_std,
+    kl_parts_log_std,
+    mean_part,
+    whitened_kl_parts,
+    wide_dtype,
+)
+from .validation import (
     _can_inspect,
     as_bound,
     check_cholesky_diagonal,
@@ -133,14 +141,6 @@ from ._validation import (
     covariance_kind,
     resolution,
     rounding_slack,
-)
-from .entropy import entropy_band_shift, entropy_loss_shift
-from .gaussian import (
-    cov_parts_log_std,
-    kl_parts_log_std,
-    mean_part,
-    whitened_kl_parts,
-    wide_dtype,
 )
 
 Eta2Rule = Callable[[Tensor, Tensor, Tensor, Tensor, Tensor], Tensor]
@@ -523,6 +523,42 @@ def _project(
     check_log_std("tril_param", log_diag)
     scale_tril = torch.tril(tril_param, -1) + torch.diag_embed(log_diag.exp())
     return _dampen_full(mean_param, scale_tril, log_diag, q_mean, q_scale_tril, eps, rule, exact)
+
+
+def kl_step_diag(
+    mean: Tensor,
+    log_std: Tensor,
+    q_mean: Tensor,
+    q_log_std: Tensor,
+    eps: Tensor,
+    paper_rule: bool = True,
+    exact: bool = False,
+) -> tuple[Tensor, Tensor]:
+    r"""The KL step of Sec. 3 alone, for diagonal Gaussians in log-std form: the covariance is
+    interpolated towards q's with the share $\eta_2$ of the budget, then the mean is shrunk
+    towards $\mu_q$ with $\eta_1$, so that $\mathrm{KL}(\pi\|q) \le \epsilon$.
+
+    It is what `entropy_kl_projection()` (``paper_rule=True``) and `kl_projection()`
+    (``paper_rule=False``) do after their entropy step, for a caller that ran its own entropy
+    step and checked q once (e.g. once per policy iteration): it checks nothing itself.
+
+    Args:
+        mean: ``[..., d]`` the mean after the entropy step.
+        log_std: ``[..., d]`` its log-std.
+        q_mean: ``[..., d]``.
+        q_log_std: ``[..., d]``, finite (q's std checked positive by the caller).
+        eps: the KL bound, a tensor broadcastable to the batch shape.
+        paper_rule: $\eta_2 = (\epsilon - \max(e, 0))/(m + r)$, valid where
+            $\mathcal H(q) - \mathcal H(\pi) \le \beta < \epsilon$ holds in every state (the
+            entropy step ran with such a bound); else $\eta_2 = \epsilon/\mathrm{KL}$.
+        exact: put the result on the boundary where it keeps the mean (as the projections'
+            ``exact``).
+
+    Returns:
+        ``(mean, std)`` of the projected Gaussian.
+    """
+    rule = _eta2_entropy_kl if paper_rule else _eta2_kl
+    return _dampen_diag(mean, log_std, q_mean, q_log_std, eps, rule, exact)
 
 
 def entropy_kl_projection(

@@ -12,7 +12,6 @@ import torch
 from torch import Tensor, nn
 
 from ._support import Projection, check_sizes, project
-from ._validation import as_bound, check_eps_beta, check_positive, rounding_slack
 from .entropy import entropy_feasible, entropy_projection, entropy_projection_diag
 from .kl import entropy_kl_inverse, entropy_kl_projection, kl_feasible, kl_projection
 from .softmax import (
@@ -22,6 +21,7 @@ from .softmax import (
     softmax_projected,
 )
 from .tempered import bernoulli_entropy, bernoulli_projected, bernoulli_projection
+from .validation import as_bound, check_eps_beta, check_positive, rounding_slack
 
 
 class _BoundMixin(nn.Module):

@@ -54,8 +54,8 @@ from ._support import (
     unless_bound_holds,
     where_allowed,
 )
-from ._validation import as_bound, rounding_slack
 from .tempered import tempered_projection
+from .validation import as_bound, rounding_slack
 
 
 def softmax_entropy(logits: Tensor, sizes: Sequence[int] | None = None) -> Tensor:

@@ -103,7 +103,8 @@ from torch import Tensor, nn
 from ._numerics import bracketed_newton, log_floor, on_rows
 from ._support import check_sizes as _check_sizes
 from ._support import groups as _groups
-from ._validation import (
+from .tempered import tempered_temperature
+from .validation import (
     _can_inspect,
     as_bound,
     check_min_entropy,
@@ -111,7 +112,6 @@ from ._validation import (
     is_plain_eager,
     rounding_slack,
 )
-from .tempered import tempered_temperature
 
 SOFTMAX_KL_NEWTON_STEPS = 24
 """Newton steps of each KL root at most (the solves run in float64). In eager mode a solve stops

@@ -59,7 +59,7 @@ from ._support import (
     unless_bound_holds,
     where_allowed,
 )
-from ._validation import is_plain_eager
+from .validation import is_plain_eager
 
 _ACCEPT_ULPS = 8.0
 r"""A root is converged where the residual of $\log(\mathrm{KL}/\mathcal H) = \log((\log N -

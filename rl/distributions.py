@@ -239,7 +239,7 @@ class ProjectedDiagGaussianDistribution(ProjectedDistribution, DiagGaussianDistr
         if log_std.dim() == 1 and not (log_std.requires_grad and th.is_grad_enabled()):
             std = self._rollout_std(log_std)
         else:
-            std = self._projected_std(log_std, self.projection.min_entropy)
+            std = self.projected_std(log_std, self.projection.min_entropy)
         self.log_std_unprojected = log_std
         self.distribution = Normal(mean_actions, std.expand_as(mean_actions))
         return self
@@ -261,13 +261,15 @@ class ProjectedDiagGaussianDistribution(ProjectedDistribution, DiagGaussianDistr
             and th.equal(cached[0], log_std)
         ):
             with th.no_grad():
-                std = self._projected_std(log_std, beta)
+                std = self.projected_std(log_std, beta)
             cached = self._cached_std = (log_std.detach().clone(), beta, std)
         return cached[2]
 
-    def _projected_std(self, log_std: th.Tensor, beta: float) -> th.Tensor:
-        """Prop. 2; where the bound holds in every row the layer is the identity, so
-        ``exp(log_std)`` is used (same values and derivatives)."""
+    def projected_std(self, log_std: th.Tensor, beta: float) -> th.Tensor:
+        r"""The std of ``Normal(mean, std)`` with $\mathcal H \ge$ ``beta`` (Prop. 2) from the
+        unprojected log-std ``[d]`` or ``[batch, d]``, differentiable; where the bound holds in
+        every row the layer is the identity, so ``exp(log_std)`` is returned (same values and
+        derivatives)."""
         raw = gaussian_entropy_log_std(log_std.detach().double())
         if raw.numel() == 0 or raw.min().item() >= beta:
             return log_std.exp()

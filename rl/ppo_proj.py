@@ -287,7 +287,7 @@ class PPOProj(PPOInq):
             # projected std, with their graph), without building and validating a Normal per
             # minibatch of which only these two tensors are read
             mean = policy.action_net(latent_pi)
-            std = dist._projected_std(log_std, dist.projection.min_entropy)
+            std = dist.projected_std(log_std, dist.projection.min_entropy)
             return policy.value_net(latent_vf), (mean, std.expand_as(mean))
         dist = policy._get_action_dist_from_latent(latent_pi)
         return policy.value_net(latent_vf), self._family.params(dist)

@@ -37,7 +37,6 @@ from torch import Tensor
 from torch.distributions import MultivariateNormal, Normal
 
 from projection_layers import SoftmaxEntropyKLProjection
-from projection_layers._validation import as_bound, check_cholesky_diagonal, check_last_dim
 from projection_layers.functional import (
     LOG_2PI,
     entropy_kl_projection,
@@ -48,9 +47,10 @@ from projection_layers.functional import (
     gaussian_kl,
     gaussian_log_prob,
     kl_projection,
+    kl_step_diag,
 )
 from projection_layers.gaussian import cov_parts_log_std, mean_part_log_std
-from projection_layers.kl import _dampen_diag, _eta2_entropy_kl, _eta2_kl
+from projection_layers.validation import as_bound, check_cholesky_diagonal, check_last_dim
 
 __all__ = [
     "GaussianFamily",
@@ -281,8 +281,7 @@ class GaussianFamily(TrustRegionFamily):
         log_std = param
         if bool((h < 0).any()):
             log_std = param + (th.relu(-h) / param.shape[-1]).unsqueeze(-1)
-        rule = _eta2_entropy_kl if n_paper else _eta2_kl
-        return _dampen_diag(mean, log_std, q_mean, q_log_std, eps_t, rule, exact)
+        return kl_step_diag(mean, log_std, q_mean, q_log_std, eps_t, bool(n_paper), exact)
 
 
 class SoftmaxFamily(TrustRegionFamily):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch.distributions import Independent, MultivariateNormal, Normal, kl_divergence
 
-from projection_layers._validation import condition_limit, resolution
+from projection_layers.validation import condition_limit, resolution
 
 
 def random_tril(gen: torch.Generator, batch, d, dtype, log_scale=1.0, off=0.5):

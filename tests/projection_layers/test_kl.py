@@ -298,3 +298,20 @@ def test_bad_arguments_name_the_parameter():
         proj(torch.zeros(3), torch.zeros(3), q_mean, torch.tensor([1.0, 0.0, 1.0]))
     with pytest.raises(ValueError, match=r"q_scale_tril.*positive"):
         proj(torch.zeros(3), torch.zeros(3, 3), q_mean, -torch.eye(3))
+
+
+@pytest.mark.parametrize("paper_rule", [True, False])
+def test_kl_step_diag_is_the_projections_kl_step(paper_rule):
+    gen = torch.Generator().manual_seed(3)
+    mean, log_std = 2 * torch.randn(64, 5, generator=gen), torch.randn(64, 5, generator=gen)
+    q_mean, q_std = torch.randn(64, 5, generator=gen), torch.rand(64, 5, generator=gen) + 0.2
+    eps, beta = 0.1, 0.05
+    if paper_rule:
+        expected = PF.entropy_kl_projection(mean, log_std, q_mean, q_std, eps, beta)
+        log_std = log_std + PF.entropy_loss_shift(log_std, q_std.log(), beta).unsqueeze(-1)
+    else:
+        expected = PF.kl_projection(mean, log_std, q_mean, q_std, eps)
+    eps_t = torch.full((64,), eps, dtype=mean.dtype)
+    got = PF.kl_step_diag(mean, log_std, q_mean, q_std.log(), eps_t, paper_rule=paper_rule)
+    torch.testing.assert_close(got, expected, rtol=0, atol=0)
+    assert bool((PF.gaussian_kl_diag(*got, q_mean, q_std) <= eps * (1 + 1e-5)).all())

@@ -14,8 +14,8 @@ from torch.distributions import Categorical, kl_divergence
 
 from projection_layers import SoftmaxEntropyKLProjection
 from projection_layers import functional as PF
-from projection_layers._validation import rounding_slack
 from projection_layers.softmax_kl import _Multipliers
+from projection_layers.validation import rounding_slack
 
 dtypes = st.sampled_from([torch.float32, torch.float64])
 

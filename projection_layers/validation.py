@@ -1,4 +1,5 @@
-"""Argument checks shared by the functional projections.
+"""Argument checks shared by the functional projections, public for code that builds on them
+(a caller that checks q once per iteration and then calls the layers' steps, as `rl` does).
 
 Shape checks always run. Value checks on tensors (a positive Cholesky diagonal, a bound given as a
 tensor) need to read the data, so they are skipped inside ``torch.func`` transforms (``vmap``,
@@ -20,6 +21,26 @@ except ImportError:  # pragma: no cover - older torch
     def _is_transformed(t: Tensor) -> bool:
         return False
 
+
+__all__ = [
+    "set_validate_args",
+    "validate_args_enabled",
+    "is_plain_eager",
+    "check_positive",
+    "check_eps_beta",
+    "check_cholesky_diagonal",
+    "condition_limit",
+    "resolution",
+    "check_scale_tril",
+    "log_std_range",
+    "check_log_std",
+    "check_finite_bound",
+    "check_last_dim",
+    "covariance_kind",
+    "as_bound",
+    "check_min_entropy",
+    "rounding_slack",
+]
 
 _VALIDATE = True
 
