@@ -18,7 +18,8 @@ evaluated on ``eval_episodes`` further episodes (not counted as training episode
 One run is one (environment, algorithm, seed). The report draws ``linear_policies.png`` (the
 evaluation return against training episodes, mean and one standard deviation over seeds, one
 panel per environment) and writes ``linear_policies.md`` (final return, mean over seeds with its
-95% bootstrap interval, per environment and algorithm, beside Mania et al.'s figures) and
+95% bootstrap interval, per environment and algorithm, the training episodes each seed took to
+reach `THRESHOLDS`, beside Mania et al.'s figures) and
 ``linear_policies_summary.json``. The mean, not the IQM of the SB3 studies, is what Mania et al.
 report, so the two stay comparable.
 
@@ -42,7 +43,7 @@ from experiments.studies.plotting import plot_mean_std, save_figure, write_table
 from experiments.studies.searchers import SEARCHERS, make_searcher
 from experiments.tools.cma_es import CMAES
 
-__all__ = ["ALGOS", "MANIA", "Config", "report", "run", "runs"]
+__all__ = ["ALGOS", "MANIA", "THRESHOLDS", "Config", "episodes_to_reach", "report", "run", "runs"]
 
 ALGOS: tuple[str, ...] = tuple(a for a in SEARCHERS if a != "REPS")
 """Every searcher of the study (see [`searchers`][experiments.studies.searchers])."""
@@ -53,6 +54,8 @@ MANIA: dict[str, str] = {
     "HalfCheetah-v5": "ARS V2-t: 3430 threshold (Table 1), up to ~6700 (Table 3)",
 }
 """Mania et al. (2018)'s figures for the MuJoCo v1 tasks (they used gym's -v1 versions)."""
+THRESHOLDS: dict[str, float] = {"Swimmer-v5": 325.0, "Hopper-v5": 3000.0, "HalfCheetah-v5": 3430.0}
+"""The return whose first crossing by the mean policy the report counts episodes to."""
 
 
 @dataclass
@@ -63,6 +66,8 @@ class Config:
         envs: gymnasium MuJoCo environment ids.
         algos: a subset of ``ALGOS``.
         seeds: one run per seed, environment and algorithm.
+        env_seeds: seeds of single environments, in place of ``seeds`` (e.g. fewer for the
+            slower Hopper).
         iterations: search updates per run (K training episodes each).
         horizon: most steps per episode.
         eps: the KL bound of ProjectionPS and MORE.
@@ -76,6 +81,7 @@ class Config:
     envs: list[str] = field(default_factory=lambda: ["Swimmer-v5", "Hopper-v5"])
     algos: list[str] = field(default_factory=lambda: list(DEFAULT_ALGOS))
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    env_seeds: dict[str, list[int]] = field(default_factory=dict)
     iterations: int = 100
     horizon: int = 1000
     eps: float = 0.1
@@ -93,6 +99,12 @@ class Config:
             raise ValueError("envs must not be empty")
         if not self.seeds:
             raise ValueError("seeds must not be empty")
+        for env, seeds in self.env_seeds.items():
+            if env not in self.envs or not seeds:
+                raise ValueError(
+                    f"env_seeds must map envs {self.envs} to non-empty seed lists, got {env!r}: "
+                    f"{seeds!r}"
+                )
         for name in ("iterations", "horizon", "eval_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -101,10 +113,16 @@ class Config:
         if not self.sigma0 > 0:
             raise ValueError(f"sigma0 must be > 0, got {self.sigma0}")
 
+    def seeds_of(self, env: str) -> list[int]:
+        """The seeds ``env`` runs with."""
+        return list(self.env_seeds.get(env, self.seeds))
+
 
 def runs(cfg: Config) -> list[Run]:
     """One run per (environment, algorithm, seed)."""
-    return [Run.make(s, env=e, algo=a) for e in cfg.envs for a in cfg.algos for s in cfg.seeds]
+    return [
+        Run.make(s, env=e, algo=a) for e in cfg.envs for a in cfg.algos for s in cfg.seeds_of(e)
+    ]
 
 
 class RunningStats:
@@ -290,6 +308,24 @@ def _figure(cfg: Config, groups: dict[tuple[str, str], list[dict]], path: Path) 
     save_figure(fig, path)
 
 
+def episodes_to_reach(result: dict[str, Any], threshold: float) -> int | None:
+    """Training episodes before the first evaluation of the mean policy at or above
+    ``threshold`` (``None`` when none is)."""
+    for episodes, ret in zip(result["episodes"], result["eval_return"], strict=True):
+        if ret >= threshold:
+            return int(episodes)
+    return None
+
+
+def _reached_cell(threshold: float | None, reached: list[int | None]) -> str:
+    """``"n/N seeds; episodes e1, e2, -"`` for the table (``-``: not reached)."""
+    if threshold is None:
+        return "-"
+    hits = sum(e is not None for e in reached)
+    each = ", ".join("-" if e is None else str(e) for e in reached)
+    return f"{hits}/{len(reached)} seeds; {each}"
+
+
 def _finals(
     groups: dict[tuple[str, str], list[dict]],
 ) -> tuple[list[list[Any]], dict[str, Any]]:
@@ -301,6 +337,8 @@ def _finals(
         n = min(len(r["eval_return"]) for r in rs)
         final = np.array([r["final_return"] for r in rs])
         mean, low, high = mean_interval(final)
+        threshold = THRESHOLDS.get(env)
+        reached = [episodes_to_reach(r, threshold) for r in rs] if threshold else []
         rows.append(
             [
                 env,
@@ -311,10 +349,17 @@ def _finals(
                 int(rs[0]["episodes"][n - 1]),
                 f"{mean:.1f} [{low:.1f}, {high:.1f}]",
                 f"{final.min():.1f} / {final.max():.1f}",
+                _reached_cell(threshold, reached),
                 MANIA.get(env, "-"),
             ]
         )
-        summary[f"{env},{algo}"] = {"final": final.tolist(), "mean": mean, "ci95": [low, high]}
+        summary[f"{env},{algo}"] = {
+            "final": final.tolist(),
+            "mean": mean,
+            "ci95": [low, high],
+            "threshold": threshold,
+            "episodes_to_threshold": reached,
+        }
     return rows, summary
 
 
@@ -335,7 +380,13 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
     headers = ["env", "algorithm", "d", "K", "seeds", "episodes"]
     text = write_table(
         outdir / "linear_policies.md",
-        [*headers, "final return, mean [95% CI]", "min / max", "Mania et al. (2018)"],
+        [
+            *headers,
+            "final return, mean [95% CI]",
+            "min / max",
+            "reached the threshold (Swimmer 325, Hopper 3000): seeds; episodes",
+            "Mania et al. (2018)",
+        ],
         rows,
         title=(
             f"Linear policies: return of the mean policy after {cfg.iterations} iterations "

@@ -3,7 +3,7 @@
 * ``ProjectionPS``: [`ProjectionPS`][rl.search.ProjectionPS] with KL <= eps and the entropy-loss
   bound beta (Eqs. 2-4);
 * ``ProjectionPS-CSA``: the same with ``step_size="csa"``, the entropy set by cumulative
-  step-size adaptation inside the KL bound;
+  step-size adaptation inside the KL bound, and the cheaper inner solve (`PROJECTION_PS_CSA`);
 * ``MORE``: [`MORE`][rl.search.MORE] with the same bounds and a ridge penalty;
 * ``CAS-MORE``: MORE with ``step_size="csa"`` (Hüttenrauch and Neumann, JMLR 2024, with the
   entropy rule enforced inside the KL bound);
@@ -26,6 +26,14 @@ SEARCHERS: tuple[str, ...] = (
     "CMA-ES",
 )
 """Every searcher `make_searcher()` builds."""
+
+PROJECTION_PS_CSA: dict[str, Any] = {"step_size": "csa", "start": "gradient", "steps": 25}
+"""``ProjectionPS-CSA``'s options: chosen with ``experiments.benchmarks.step_size`` on generated
+quadratics (seeds 200-202, d = 10, K = 10, 80 updates), where the gradient start with 25 steps
+matched or beat 100 steps from q on all three families at about a third of the time; the CSA
+constants keep the defaults of [`CumulativeStepSize`][rl.search.base.CumulativeStepSize] (the
+direction normalisation, a gain of 2, a larger KL share and rank utilities each traded one
+family for another or lost)."""
 
 
 def make_searcher(
@@ -65,9 +73,10 @@ def make_searcher(
 
     if algo == "CMA-ES":
         return CMAES(mean.numpy(), sigma0, population, seed)
-    if algo in ("ProjectionPS", "ProjectionPS-CSA"):
-        step = "csa" if algo.endswith("-CSA") else "bound"
-        return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed, step_size=step)
+    if algo == "ProjectionPS":
+        return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed)
+    if algo == "ProjectionPS-CSA":
+        return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed, **PROJECTION_PS_CSA)
     if algo in ("MORE", "CAS-MORE"):
         step = "csa" if algo == "CAS-MORE" else "bound"
         return MORE(mean, cov, eps=eps, beta=beta, ridge=more_ridge, seed=seed, step_size=step)

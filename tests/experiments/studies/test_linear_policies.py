@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from experiments.runner import run_experiment
-from experiments.studies.linear_policies import Config, RunningStats
+from experiments.studies.linear_policies import Config, RunningStats, episodes_to_reach, runs
 from tests import ROOT
 
 pytest.importorskip("mujoco")
@@ -43,3 +43,25 @@ def test_bad_config_raises():
         Config(algos=["ARS"])
     with pytest.raises(ValueError, match="sigma0"):
         Config(sigma0=0.0)
+
+
+def test_env_seeds_replace_the_seeds_of_one_env():
+    cfg = Config(
+        envs=["Swimmer-v5", "Hopper-v5"],
+        seeds=[0, 1, 2, 3, 4],
+        algos=["CMA-ES"],
+        env_seeds={"Hopper-v5": [0, 1, 2]},
+    )
+    ids = [r.id for r in runs(cfg)]
+    assert sum("Swimmer" in i for i in ids) == 5 and sum("Hopper" in i for i in ids) == 3
+    with pytest.raises(ValueError, match="env_seeds"):
+        Config(envs=["Swimmer-v5"], env_seeds={"Hopper-v5": [0]})
+    with pytest.raises(ValueError, match="env_seeds"):
+        Config(envs=["Swimmer-v5"], env_seeds={"Swimmer-v5": []})
+
+
+def test_episodes_to_reach_is_the_first_evaluation_at_the_threshold():
+    result = {"episodes": [0, 12, 24, 36], "eval_return": [10.0, 330.0, 300.0, 400.0]}
+    assert episodes_to_reach(result, 325.0) == 12
+    assert episodes_to_reach(result, 400.0) == 36
+    assert episodes_to_reach(result, 401.0) is None
