@@ -108,7 +108,8 @@ def fit_quadratic(z: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor, T
     r"""Ridge regression of $y \approx z^TRz + r^Tz + r_0$, cross terms counted once.
 
     Solves $(\Phi^T\Phi/K + \lambda D)c = \Phi^Ty/K$ with D the identity without its
-    intercept entry (batched, `solve()`).
+    intercept entry (batched, `solve()`; by least squares where that system is numerically
+    singular).
 
     Args:
         z: inputs ``[B, K, d]`` (whitened samples).
@@ -124,7 +125,14 @@ def fit_quadratic(z: Tensor, y: Tensor, ridge: float) -> tuple[Tensor, Tensor, T
     pen = torch.ones(p, dtype=z.dtype)
     pen[0] = 0.0
     gram = phi.mT @ phi / k + ridge * torch.diag(pen)
-    c = torch.linalg.solve(gram, (phi.mT @ y.unsqueeze(-1)).squeeze(-1) / k)
+    rhs = (phi.mT @ y.unsqueeze(-1)).squeeze(-1) / k
+    c, info = torch.linalg.solve_ex(gram, rhs)
+    failed = info != 0
+    if bool(failed.any()):
+        # numerically singular: the samples are quantised to the mean's resolution (a search
+        # distribution that shrank below it, where a whitened coordinate is 1e7 or more), so the
+        # ridge no longer counts; the least-squares solution of the normal equations instead
+        c[failed] = torch.linalg.lstsq(gram[failed], rhs[failed].unsqueeze(-1)).solution[..., 0]
     iu = torch.triu_indices(d, d)
     upper = torch.zeros(b, d, d, dtype=z.dtype)
     upper[:, iu[0], iu[1]] = c[:, 1 + d :]

@@ -181,3 +181,26 @@ def test_infinite_beta_is_kl_only():
     info = algo.tell(theta, -(theta - 1).square().sum(-1))
     assert float(info["omega"]) == 0.0
     assert float(info["kl"]) == pytest.approx(0.1, rel=1e-8)
+
+
+def test_fit_survives_samples_quantised_below_the_means_resolution():
+    """A search distribution far below its mean's resolution gives samples that are the mean or
+    one ulp away (whitened coordinates of 1e7 and more; this row is from CAS-MORE on BBOB at
+    d = 2): the normal equations are then numerically singular, and the fit falls back to least
+    squares instead of raising."""
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(3, 6, 2, generator=gen, dtype=torch.float64)
+    z[1] = 0.0
+    z[1, 0] = torch.tensor([-1.2957615013291747, 74050602.55493549], dtype=torch.float64)
+    y = torch.randn(3, 6, generator=gen, dtype=torch.float64)
+    y[1] = 0.0
+    phi = quadratic_features(z[1])
+    pen = torch.tensor([0.0, 1, 1, 1, 1, 1], dtype=torch.float64)
+    _, info = torch.linalg.solve_ex(phi.mT @ phi / 6 + 0.1 * torch.diag(pen), phi.mT @ y[1] / 6)
+    assert int(info) != 0  # what the plain solve meets
+    big_r, r, r0 = fit_quadratic(z, y, ridge=0.1)
+    assert all(bool(torch.isfinite(t).all()) for t in (big_r, r, r0))
+    assert float(big_r[1].abs().max()) == 0 and float(r[1].abs().max()) == 0  # y = 0: no model
+    want = fit_quadratic(z[[0, 2]], y[[0, 2]], ridge=0.1)
+    for got, w in zip((big_r, r, r0), want, strict=True):
+        torch.testing.assert_close(got[[0, 2]], w)
