@@ -531,7 +531,7 @@ def kl_step_diag(
     q_mean: Tensor,
     q_log_std: Tensor,
     eps: Tensor,
-    paper_rule: bool = True,
+    paper_rule: bool | Tensor = True,
     exact: bool = False,
 ) -> tuple[Tensor, Tensor]:
     r"""The KL step of Sec. 3 alone, for diagonal Gaussians in log-std form: the covariance is
@@ -550,14 +550,22 @@ def kl_step_diag(
         eps: the KL bound, a tensor broadcastable to the batch shape.
         paper_rule: $\eta_2 = (\epsilon - \max(e, 0))/(m + r)$, valid where
             $\mathcal H(q) - \mathcal H(\pi) \le \beta < \epsilon$ holds in every state (the
-            entropy step ran with such a bound); else $\eta_2 = \epsilon/\mathrm{KL}$.
+            entropy step ran with such a bound); else $\eta_2 = \epsilon/\mathrm{KL}$. A bool
+            tensor broadcastable to the batch shape picks the rule row by row.
         exact: put the result on the boundary where it keeps the mean (as the projections'
             ``exact``).
 
     Returns:
         ``(mean, std)`` of the projected Gaussian.
     """
-    rule = _eta2_entropy_kl if paper_rule else _eta2_kl
+    if isinstance(paper_rule, Tensor):
+        rows = paper_rule
+
+        def rule(m: Tensor, r: Tensor, e: Tensor, eps: Tensor, active: Tensor) -> Tensor:
+            paper = _eta2_entropy_kl(m, r, e, eps, active & rows)
+            return torch.where(rows, paper, _eta2_kl(m, r, e, eps, active & ~rows))
+    else:
+        rule = _eta2_entropy_kl if paper_rule else _eta2_kl
     return _dampen_diag(mean, log_std, q_mean, q_log_std, eps, rule, exact)
 
 

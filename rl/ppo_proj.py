@@ -73,6 +73,7 @@ from rl.distributions import ProjectedDiagGaussianDistribution
 from rl.policies import ProjectedPolicyMixin
 from rl.trust_region import (
     Params,
+    TrustRegionFamily,
     detach_params,
     family_of,
     index_params,
@@ -118,6 +119,23 @@ def _floats(values: list[Any]) -> list[float]:
     return [float(v) for v in values]
 
 
+def _projected_terms(
+    family: TrustRegionFamily,
+    raw: Params,
+    q: Params,
+    actions: th.Tensor,
+    eps: th.Tensor,
+    min_entropy: float,
+    exact: bool,
+) -> tuple[Params, th.Tensor, th.Tensor, th.Tensor]:
+    """A minibatch's projection onto the trust region around ``q`` (rows of the family's
+    ``prepare``), the regression term, and the projected policy's log-probabilities of
+    ``actions`` and entropies: ``(proj, reg, log_prob, entropy)``."""
+    proj = family.project_prepared(raw, q, eps, min_entropy, exact)
+    reg = family.kl(raw, detach_params(proj)).mean()
+    return proj, reg, family.log_prob(proj, actions), family.entropy(proj)
+
+
 def _check_kl_bound(value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(
@@ -159,6 +177,12 @@ class PPOProj(PPOInq):
             form of Sec. 3 can land inside).
         max_backtracks: halvings of the line search before it returns to the rollout policy
             ($\alpha = 0$), >= 0.
+        compile_projection: run the projection of each minibatch, with the regression term and
+            the projected log-probabilities, through ``torch.compile`` (one fused kernel for its
+            ~100 small operations, forward and backward). It pays on long runs: the first
+            minibatch compiles (seconds to tens of seconds on a CPU; cached on disk by
+            inductor), after which the projection costs a fraction of its eager time (see the
+            SB3 page). Values and gradients agree with eager mode to rounding.
         **kwargs: keyword arguments of ``PPO`` and ``PPOInq`` (``entropy_start``,
             ``entropy_end``, ``entropy_end_iteration``). ``clip_range`` defaults to ``None``
             (no clipping: the projection bounds the step); a float or schedule turns PPO's
@@ -178,6 +202,7 @@ class PPOProj(PPOInq):
         trust_region_coeff: float = 10.0,
         exact: bool = False,
         max_backtracks: int = 10,
+        compile_projection: bool = False,
         **kwargs: Any,
     ) -> None:
         if not callable(kl_bound):
@@ -195,6 +220,7 @@ class PPOProj(PPOInq):
         self.trust_region_coeff = float(trust_region_coeff)
         self.exact = bool(exact)
         self.max_backtracks = max_backtracks
+        self.compile_projection = bool(compile_projection)
         self.trust_region_history: list[dict[str, float]] = []
         self.last_update: TrustRegionUpdate | None = None
         self._actor_names: list[str] | None = None
@@ -212,9 +238,12 @@ class PPOProj(PPOInq):
             if clip is None:
                 self.clip_range = None
         self._family = family_of(self.policy.action_dist)
+        self._terms = _projected_terms
+        if self.compile_projection:
+            self._terms = th.compile(_projected_terms, dynamic=False)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "last_update", "_family"]
+        return [*super()._excluded_save_params(), "last_update", "_family", "_terms"]
 
     def learn(  # type: ignore[override]
         self,
@@ -360,6 +389,10 @@ class PPOProj(PPOInq):
         pg, vf, ent, reg_log, clip_log = [], [], [], [], []
         # what the projections need of q alone, once for all the minibatches
         prepared = family.prepare(rollout, eps, beta)
+        # compiled, a tensor, so that the graph does not specialise on (a schedule's) value
+        eps_t: Any = eps
+        if self.compile_projection:
+            eps_t = th.tensor(eps, dtype=data.advantages.dtype, device=data.advantages.device)
         for epoch in range(self.n_epochs):
             approx_kls: list[Any] = []
             # NumPy's global state, as SB3's rollout buffer (seeded by set_random_seed)
@@ -380,11 +413,12 @@ class PPOProj(PPOInq):
                 n_active = int(active.sum())
                 log["active"].append(n_active / active.numel())
                 if n_active:
-                    proj = family.project_prepared(raw, q, eps, beta, self.exact)
-                    reg = family.kl(raw, detach_params(proj)).mean()
+                    _, reg, log_prob, entropy = self._terms(
+                        family, raw, q, actions_e[mb], eps_t, beta, self.exact
+                    )
                 else:  # the projection is the identity and the regression term zero
-                    proj, reg = raw, None
-                log_prob = family.log_prob(proj, actions_e[mb])
+                    reg = None
+                    log_prob, entropy = family.log_prob(raw, actions_e[mb]), family.entropy(raw)
                 advantages = advantages_e[mb]
                 if self.normalize_advantage and len(advantages) > 1:
                     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
@@ -403,7 +437,7 @@ class PPOProj(PPOInq):
                         values - old_values, -clip_range_vf, clip_range_vf
                     )
                 value_loss = F.mse_loss(returns_e[mb], values)
-                entropy_loss = -family.entropy(proj).mean()
+                entropy_loss = -entropy.mean()
                 loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
                 if reg is not None:
                     loss = loss + self.trust_region_coeff * reg

@@ -259,29 +259,26 @@ class GaussianFamily(TrustRegionFamily):
         self, p: Params, prepared: Params, eps: float, min_entropy: float, exact: bool
     ) -> Params:
         """`gaussian_trust_region()` with q's parts from `prepare` (the layers' diagonal path,
-        without re-deriving and re-checking them per minibatch); mixed minibatches, where some
-        states take the paper's step and others the entropy step then the KL step, and full
-        covariances take `project`."""
+        without re-deriving and re-checking them per minibatch); full covariances take
+        `project`. Branch-free (no host sync), so that it compiles into one graph: every row
+        takes the entropy step, then the KL step with the paper's $\\eta_2$ where
+        $\beta_s < \\epsilon$ and $\\eta_2 = \\epsilon/\\mathrm{KL}$ elsewhere, row by row, as
+        `gaussian_trust_region()` does."""
         if len(prepared) == 2:
             return self.project(p, prepared, eps, min_entropy, exact)
         q_mean, q_std, q_log_std, beta_rel, paper, target = prepared
-        n_paper = int(paper.sum())
-        if 0 < n_paper < paper.numel():
-            return self.project(p, (q_mean, q_std), eps, min_entropy, exact)
         mean, param = p[0], p[1].log()
         check_last_dim("mean_param", mean, q_mean.shape[-1])
         check_last_dim("tril_param", param, q_mean.shape[-1], trailing=1)
         eps_t = as_bound(eps, q_mean)
-        # Prop. 2 for H(q) - H(pi) <= beta_s, then the KL step: the paper's eta2 where
-        # beta_s < eps in every state, else eta2 = eps / KL (as gaussian_trust_region)
-        # (entropy_loss_shift's ops; where no state is below its target, which the acting
-        # policy's own entropy bound makes the common case, the shift is 0 with a 0 derivative
-        # and is left out)
+        # Prop. 2 for H(q) - H(pi) <= beta_s (entropy_loss_shift's ops): the shift is 0 with a
+        # 0 derivative where no state is below its target, which the acting policy's own
+        # entropy bound makes the common case, so eager mode leaves it out there
         h = gaussian_entropy_log_std(param) - target
         log_std = param
-        if bool((h < 0).any()):
+        if th.compiler.is_compiling() or bool((h < 0).any()):
             log_std = param + (th.relu(-h) / param.shape[-1]).unsqueeze(-1)
-        return kl_step_diag(mean, log_std, q_mean, q_log_std, eps_t, bool(n_paper), exact)
+        return kl_step_diag(mean, log_std, q_mean, q_log_std, eps_t, paper, exact)
 
 
 class SoftmaxFamily(TrustRegionFamily):

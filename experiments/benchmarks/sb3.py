@@ -24,6 +24,9 @@ policy's default otherwise).
 ``--pairs PPOProj`` compares SB3's ``PPO`` with [`PPOProj`][rl.ppo_proj.PPOProj] at its defaults
 (the per-state trust region, the regression term and the line search; the same entropy schedule
 as PPO-Inq, so ``--inactive`` applies to it too); in the table it is the variant of base ``PPO``.
+``--pairs PPOProj-compile`` is the same with ``compile_projection=True``: its time includes
+compiling (in this process, ``TORCHINDUCTOR_COMPILE_THREADS=1``, so that the CPU time counts it);
+the first repetition compiles from scratch, later ones find inductor's on-disk cache.
 
 Usage:
 
@@ -52,10 +55,15 @@ import torch
 from experiments.studies.sb3_variants import make_variant
 from projection_layers.functional import METHODS
 
-PAIRS = ("PPO", "TRPO", "PPOProj")
+PAIRS = ("PPO", "TRPO", "PPOProj", "PPOProj-compile")
 """The pairs: the base algorithm and its variant (`VARIANTS`)."""
 DEFAULT_PAIRS = ("PPO", "TRPO")
-VARIANTS = {"PPO": ("PPO", "PPO-Inq"), "TRPO": ("TRPO", "TRPO-Inq"), "PPOProj": ("PPO", "PPOProj")}
+VARIANTS = {
+    "PPO": ("PPO", "PPO-Inq"),
+    "TRPO": ("TRPO", "TRPO-Inq"),
+    "PPOProj": ("PPO", "PPOProj"),
+    "PPOProj-compile": ("PPO", "PPOProj-compile"),
+}
 """``pair -> (base, variant)``, names of `make_variant()` or ``"PPOProj"``."""
 
 
@@ -91,8 +99,9 @@ def time_learn(
     """CPU and wall seconds spent in ``learn(steps)`` of one variant (construction excluded).
 
     Args:
-        algo: a variant of [`ALGOS`][experiments.studies.sb3_variants.ALGOS], or ``"PPOProj"``
-            (PPO's keyword arguments and ``inq_kwargs``, as ``PPO-Inq``).
+        algo: a variant of [`ALGOS`][experiments.studies.sb3_variants.ALGOS], ``"PPOProj"``
+            (PPO's keyword arguments and ``inq_kwargs``, as ``PPO-Inq``) or
+            ``"PPOProj-compile"`` (the same with ``compile_projection=True``).
         env_id: a gymnasium id or a name of `CASES`.
         steps: total timesteps.
         seed: seed of the algorithm.
@@ -102,8 +111,9 @@ def time_learn(
         ``(cpu_seconds, wall_seconds)`` of ``learn``.
     """
     make_env, policy, kwargs = CASES.get(env_id, (lambda: env_id, "MlpPolicy", {}))
-    if algo == "PPOProj":
-        model = _ppo_proj(make_env(), seed, kwargs, inq_kwargs, policy)
+    if algo in ("PPOProj", "PPOProj-compile"):
+        extra = {"compile_projection": True} if algo == "PPOProj-compile" else {}
+        model = _ppo_proj(make_env(), seed, kwargs, {**inq_kwargs, **extra}, policy)
     else:
         model = make_variant(
             algo, make_env(), seed=seed, kwargs=kwargs, inq_kwargs=inq_kwargs, policy=policy
@@ -157,6 +167,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
         parser.error("--steps and --reps must be >= 1")
 
     torch.set_num_threads(1)
+    if "PPOProj-compile" in args.pairs:  # compile in this process, so that CPU time counts it
+        os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
     print(
         f"machine: {platform.machine()} {platform.processor() or ''} "
         f"cpus={os.cpu_count()} load1={os.getloadavg()[0]:.2f} | python {platform.python_version()}"

@@ -315,3 +315,17 @@ def test_kl_step_diag_is_the_projections_kl_step(paper_rule):
     got = PF.kl_step_diag(mean, log_std, q_mean, q_std.log(), eps_t, paper_rule=paper_rule)
     torch.testing.assert_close(got, expected, rtol=0, atol=0)
     assert bool((PF.gaussian_kl_diag(*got, q_mean, q_std) <= eps * (1 + 1e-5)).all())
+
+
+def test_kl_step_diag_takes_the_rule_row_by_row():
+    gen = torch.Generator().manual_seed(4)
+    mean, log_std = 2 * torch.randn(32, 3, generator=gen), torch.randn(32, 3, generator=gen)
+    q_mean, q_log_std = torch.randn(32, 3, generator=gen), 0.3 * torch.randn(32, 3, generator=gen)
+    eps = torch.full((32,), 0.1)
+    rows = torch.rand(32, generator=gen) < 0.5
+    got = PF.kl_step_diag(mean, log_std, q_mean, q_log_std, eps, paper_rule=rows)
+    paper = PF.kl_step_diag(mean, log_std, q_mean, q_log_std, eps, paper_rule=True)
+    kl_only = PF.kl_step_diag(mean, log_std, q_mean, q_log_std, eps, paper_rule=False)
+    for g, p, k in zip(got, paper, kl_only, strict=True):
+        assert torch.equal(g, torch.where(rows.unsqueeze(-1), p, k))
+    assert not torch.equal(paper[1], kl_only[1])  # the two rules differ on these inputs

@@ -204,6 +204,31 @@ def test_code_for_ppo_runs_with_the_class_name_changed(tmp_path):
 
 
 @pytest.mark.slow
+def test_compiled_projection_trains_as_eager_and_keeps_the_bounds(tmp_path):
+    """compile_projection=True: the same training to rounding (a kl_bound schedule, so the bound
+    changes between iterations without recompiling per value), the guarantee, save/load."""
+    trained = {}
+    for compiled in (False, True):
+        model = small(
+            "Pendulum-v1",
+            kl_bound=lambda progress: 0.005 + 0.01 * progress,
+            n_steps=128,
+            compile_projection=compiled,
+        )
+        guard = Guarantee(model)
+        model.learn(512)
+        guard.check()
+        assert max(guard.active) > 0
+        trained[compiled] = torch.cat([p.detach().flatten() for p in model.policy.parameters()])
+    torch.testing.assert_close(trained[True], trained[False], rtol=1e-4, atol=1e-5)
+    del model.train  # the guard
+    model.save(tmp_path / "model")
+    loaded = PPOProj.load(tmp_path / "model", env=model.get_env(), device="cpu")
+    assert loaded.compile_projection
+    loaded.learn(128, reset_num_timesteps=False)
+
+
+@pytest.mark.slow
 def test_schedule_and_clipping_options():
     bounds = []
 
