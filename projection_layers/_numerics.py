@@ -34,6 +34,24 @@ def log_floor(dtype: torch.dtype) -> float:
     return math.log(torch.finfo(dtype).tiny) + 1.0
 
 
+class PositionalFunction(torch.autograd.Function):
+    """A ``torch.autograd.Function`` (``setup_context`` style, so that it runs under
+    ``torch.func`` transforms) called with every argument of ``forward`` positional.
+
+    ``Function.apply`` binds the arguments to ``forward``'s signature with ``inspect`` on every
+    call, which is a no-op then and costs about 45 us: a tenth of a two-category tempered
+    projection of one state (measured with cProfile). Outside transforms this ``apply`` goes
+    straight to the C++ one, as torch's does after the binding; under transforms it is torch's.
+    """
+
+    @classmethod
+    def apply(cls, *args):  # type: ignore[override]
+        if torch._C._are_functorch_transforms_active():
+            return super().apply(*args)
+        args = torch._functorch.utils.unwrap_dead_wrappers(args)
+        return super(torch.autograd.Function, cls).apply(*args)  # the C++ apply
+
+
 def logaddexp(a: Tensor, b: Tensor) -> Tensor:
     r"""$\log(e^a + e^b)$ with finite first *and second* derivatives for any finite inputs.
 

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ._numerics import bracketed_newton, log_floor, newton_steps, on_rows
+from ._numerics import PositionalFunction, bracketed_newton, log_floor, newton_steps, on_rows
 from ._support import (
     Projection,
     check_sizes,
@@ -203,7 +203,7 @@ def _backward_terms(
     return r, active, alpha, inv_p, r_c, df_dv, out
 
 
-class _BoundaryMixture(torch.autograd.Function):
+class _BoundaryMixture(PositionalFunction):
     r"""$(z, \beta) \mapsto (\log p, v, \log r)$ with $r = \operatorname{softmax}(z)$,
     $p = \alpha r + (1-\alpha)u$, $v = \log\alpha$, $\mathcal H(p) = \beta$ where
     $\mathcal H(r) < \beta$, else $p = r$, $v = 0$; u uniform on the allowed actions.

@@ -100,7 +100,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._numerics import bracketed_newton, log_floor, on_rows
+from ._numerics import PositionalFunction, bracketed_newton, log_floor, on_rows
 from ._support import check_sizes as _check_sizes
 from ._support import groups as _groups
 from .tempered import tempered_temperature
@@ -319,7 +319,7 @@ def _may_hold(mask: Tensor) -> bool:
     return not is_plain_eager(mask) or bool(mask.any())
 
 
-class _Multipliers(torch.autograd.Function):
+class _Multipliers(PositionalFunction):
     r"""$(\log r, \log q, \epsilon, \beta) \mapsto (a, c, \text{case})$: the multipliers of the
     projection $\log p = a(\log r - \log q) + c\log q - \log Z$ per row, and which bounds are
     active (bit 1: KL, bit 2: entropy; not differentiable).

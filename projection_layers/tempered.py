@@ -48,7 +48,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ._numerics import bracketed_newton, log_floor, on_rows
+from ._numerics import PositionalFunction, bracketed_newton, log_floor, on_rows
 from ._support import (
     Projection,
     check_sizes,
@@ -178,6 +178,11 @@ def _two_category_root(beta: float, device: torch.device) -> float:
     return 1e3 * v.exp().item()
 
 
+def v_scale(v: Tensor) -> Tensor:
+    """$s = e^v$ ``[...]`` as a factor of the logits ``[..., n]``."""
+    return v.exp().unsqueeze(-1)
+
+
 def _two_category_start(
     z: Tensor, beta: Tensor, sizes: tuple[int, ...], active: Tensor, allowed: Tensor | None
 ) -> Tensor | None:
@@ -252,7 +257,12 @@ def _temperature_root(
         # solved along (and discarded), and must not hold back the early stop of the others
         tol = torch.where(live, tol, torch.full_like(tol, math.inf))
         if exact_start:  # the root of two categories from that of one bound (see below)
-            if bool((fn(start)[0].abs() <= tol).all()):
+            # F there from the closed-form entropy of two categories (bernoulli_entropy of the
+            # logit gap of the rounded s z, which is what a consumer's log_softmax sees)
+            sz = v_scale(start) * z
+            h0 = bernoulli_entropy((sz[..., 1] - sz[..., 0]).unsqueeze(-1))
+            kl0 = (log_n - h0).clamp_min(tiny)
+            if bool(((kl0.log() - h0.clamp_min(tiny).log() - log_ratio).abs() <= tol).all()):
                 return start  # accepted as a converged Newton iterate is
         lin, quad, var_u = _ranges(parts, masks, z.shape[:-1])
         s_lo = torch.maximum(gap / lin.clamp_min(tiny), (8.0 * gap / quad.clamp_min(tiny)).sqrt())
@@ -292,7 +302,7 @@ def _temperature_root(
     return v.clone()
 
 
-class _Temperature(torch.autograd.Function):
+class _Temperature(PositionalFunction):
     r"""$(z, \beta) \mapsto (s, \text{active})$, the inverse temperature of the projection (1
     where inactive) and where the bound is active, for logits ``z`` that are 0 where ``allowed``
     is False (masked).
