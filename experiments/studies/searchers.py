@@ -6,7 +6,7 @@
   step-size adaptation inside the KL bound, and the cheaper inner solve (`PROJECTION_PS_CSA`);
 * ``MORE``: [`MORE`][rl.search.MORE] with the same bounds and a ridge penalty;
 * ``CAS-MORE``: MORE with ``step_size="csa"`` (Hüttenrauch and Neumann, JMLR 2024, with the
-  entropy rule enforced inside the KL bound);
+  entropy rule enforced inside the KL bound); both ``-CSA`` methods take the KL bound `CSA_EPS`;
 * ``REPS``: [`REPS`][rl.search.REPS] with the KL bound alone;
 * ``CMA-ES``: [`CMAES`][experiments.tools.cma_es.CMAES], with neither bound.
 """
@@ -26,6 +26,14 @@ SEARCHERS: tuple[str, ...] = (
     "CMA-ES",
 )
 """Every searcher `make_searcher()` builds."""
+
+CSA_EPS: float = 0.5
+"""The KL bound of ``ProjectionPS-CSA`` and ``CAS-MORE`` in the studies: CAS-MORE's own bound on
+the mean step (its ``epsilon_mean``). On the generated quadratics of
+``experiments.benchmarks.step_size`` (seeds 200-202, d = 10) 0.5 beat 0.1 for both: log10 of
+the final gap (far sphere, far ellipsoid, ill-conditioned near) +1.62 / +3.29 / -1.72 against
++2.11 / +3.96 / -1.35 for CAS-MORE, +1.50 / +3.70 / -1.00 against +2.65 / +4.99 / -1.44 for
+ProjectionPS-CSA; 1.0 was worse than 0.5 near the optimum for both."""
 
 PROJECTION_PS_CSA: dict[str, Any] = {"step_size": "csa", "start": "gradient", "steps": 25}
 """``ProjectionPS-CSA``'s options: chosen with ``experiments.benchmarks.step_size`` on generated
@@ -47,6 +55,7 @@ def make_searcher(
     sigma0: float,
     population: int,
     seed: int,
+    csa_eps: float = CSA_EPS,
 ) -> Any:
     """One searcher of `SEARCHERS` from ``N(mean, cov)``.
 
@@ -54,13 +63,14 @@ def make_searcher(
         algo: its name.
         mean: ``[d]`` or ``[B, d]`` (``CMA-ES``: ``[d]`` only).
         cov: ``[d, d]`` or ``[B, d, d]`` (``CMA-ES`` starts from ``sigma0`` instead).
-        eps: the KL bound of every method but CMA-ES.
+        eps: the KL bound of ProjectionPS, MORE and REPS.
         beta: the entropy-loss bound of ProjectionPS and MORE (unused by their ``-CSA``
             variants, whose entropy rule replaces it).
         more_ridge: MORE's ridge penalty.
         sigma0: CMA-ES's initial step size.
         population: CMA-ES's population (the others take K at each ``ask``).
         seed: the sampler's seed.
+        csa_eps: the KL bound of ProjectionPS-CSA and CAS-MORE.
 
     Returns:
         The searcher (ask/tell).
@@ -76,10 +86,11 @@ def make_searcher(
     if algo == "ProjectionPS":
         return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed)
     if algo == "ProjectionPS-CSA":
-        return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed, **PROJECTION_PS_CSA)
-    if algo in ("MORE", "CAS-MORE"):
-        step = "csa" if algo == "CAS-MORE" else "bound"
-        return MORE(mean, cov, eps=eps, beta=beta, ridge=more_ridge, seed=seed, step_size=step)
+        return ProjectionPS(mean, cov, eps=csa_eps, beta=beta, seed=seed, **PROJECTION_PS_CSA)
+    if algo == "MORE":
+        return MORE(mean, cov, eps=eps, beta=beta, ridge=more_ridge, seed=seed)
+    if algo == "CAS-MORE":
+        return MORE(mean, cov, eps=csa_eps, beta=beta, ridge=more_ridge, seed=seed, step_size="csa")
     if algo == "REPS":
         return REPS(mean, cov, eps=eps, seed=seed)
     raise ValueError(f"algo must be one of {list(SEARCHERS)}, got {algo!r}")
