@@ -72,6 +72,7 @@ from rl.callbacks import DRIFT_KEYS
 from rl.distributions import ProjectedDiagGaussianDistribution
 from rl.policies import ProjectedPolicyMixin
 from rl.trust_region import (
+    GaussianFamily,
     Params,
     TrustRegionFamily,
     detach_params,
@@ -179,10 +180,10 @@ class PPOProj(PPOInq):
             ($\alpha = 0$), >= 0.
         compile_projection: run the projection of each minibatch, with the regression term and
             the projected log-probabilities, through ``torch.compile`` (one fused kernel for its
-            ~100 small operations, forward and backward). It pays on long runs: the first
-            minibatch compiles (seconds to tens of seconds on a CPU; cached on disk by
-            inductor), after which the projection costs a fraction of its eager time (see the
-            SB3 page). Values and gradients agree with eager mode to rounding.
+            ~100 small operations, forward and backward); ``Box`` actions only. It pays on long
+            runs: the first minibatch compiles (seconds to tens of seconds on a CPU; cached on
+            disk by inductor), after which the projection costs a fraction of its eager time
+            (see the SB3 page). Values and gradients agree with eager mode to rounding.
         **kwargs: keyword arguments of ``PPO`` and ``PPOInq`` (``entropy_start``,
             ``entropy_end``, ``entropy_end_iteration``). ``clip_range`` defaults to ``None``
             (no clipping: the projection bounds the step); a float or schedule turns PPO's
@@ -240,6 +241,13 @@ class PPOProj(PPOInq):
         self._family = family_of(self.policy.action_dist)
         self._terms = _projected_terms
         if self.compile_projection:
+            if not isinstance(self._family, GaussianFamily):
+                raise ValueError(
+                    "compile_projection=True needs Box actions (a Gaussian policy), got "
+                    f"{type(self.action_space).__name__}: the categorical projection depends on "
+                    "the entropy bound, which changes every iteration, and would recompile each "
+                    "time"
+                )
             self._terms = th.compile(_projected_terms, dynamic=False)
 
     def _excluded_save_params(self) -> list[str]:

@@ -297,6 +297,11 @@ def test_bad_arguments_raise(kwargs, match):
         PPOProj("MlpPolicy", "Pendulum-v1", device="cpu", **kwargs)
 
 
+def test_compile_projection_needs_box_actions():
+    with pytest.raises(ValueError, match="compile_projection=True needs Box actions"):
+        PPOProj("MlpPolicy", "CartPole-v1", device="cpu", compile_projection=True)
+
+
 # --- the Gaussian trust region on random and extreme inputs -----------------------------------
 
 
