@@ -35,13 +35,22 @@ the final gap (far sphere, far ellipsoid, ill-conditioned near) +1.62 / +3.29 / 
 +2.11 / +3.96 / -1.35 for CAS-MORE, +1.50 / +3.70 / -1.00 against +2.65 / +4.99 / -1.44 for
 ProjectionPS-CSA; 1.0 was worse than 0.5 near the optimum for both."""
 
-PROJECTION_PS_CSA: dict[str, Any] = {"step_size": "csa", "start": "gradient", "steps": 25}
+PROJECTION_PS_CSA: dict[str, Any] = {
+    "step_size": "csa",
+    "start": "gradient",
+    "steps": 25,
+    "rank_utilities": True,
+}
 """``ProjectionPS-CSA``'s options: chosen with ``experiments.benchmarks.step_size`` on generated
 quadratics (seeds 200-202, d = 10, K = 10, 80 updates), where the gradient start with 25 steps
-matched or beat 100 steps from q on all three families at about a third of the time; the CSA
-constants keep the defaults of [`CumulativeStepSize`][rl.search.base.CumulativeStepSize] (the
-direction normalisation, a gain of 2, a larger KL share and rank utilities each traded one
-family for another or lost)."""
+matched or beat 100 steps from q on all three families at about a third of the time. Rank
+utilities keep one enormous return from flattening all the others: with raw standardized
+returns and KL <= 0.5 the full BBOB run at d = 5 diverged on f18 (instance 2: the mean at 5e3
+and the standard deviations at 7e3 after 604 updates, until the returns overflowed), with ranks
+it did not; on the quadratics they cost little at that bound (+1.69 / +3.54 / -0.82 against
++1.50 / +3.70 / -1.00). The CSA constants keep the defaults of
+[`CumulativeStepSize`][rl.search.base.CumulativeStepSize] (the direction normalisation, a gain
+of 2 and a larger KL share each traded one family for another)."""
 
 
 def make_searcher(
