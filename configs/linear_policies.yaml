@@ -1,6 +1,6 @@
 # Linear policies on MuJoCo (experiments/studies/linear_policies.py): the five direct searchers
 # on Swimmer-v5 (5 seeds) and Hopper-v5 (3 seeds), 100 iterations of K = 4 + 3 ln d episodes
-# (1200 training episodes on Swimmer, 1400 on Hopper); ProjectionPS-CSA and CAS-MORE within KL <= csa_eps.
+# (1200 training episodes on Swimmer, 1400 on Hopper); CAS-MORE within KL <= cas_more_eps.
 #   python -m experiments configs/linear_policies.yaml --workers 2
 experiment: linear_policies
 envs: [Swimmer-v5, Hopper-v5]
@@ -11,7 +11,7 @@ env_seeds:
 iterations: 100
 horizon: 1000
 eps: 0.1
-csa_eps: 0.5
+cas_more_eps: 0.5
 beta: 0.05
 sigma0: 0.2
 eval_every: 10

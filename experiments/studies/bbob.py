@@ -9,7 +9,7 @@ coco-experiment, functions 1-24, dimensions 2, 5, 10, 20, instances 1-3; a budge
 $K = \lfloor 4 + 3\ln d\rfloor$ samples per iteration; the initial distribution
 $\mathcal N(x_0, \sigma_0^2I)$ with COCO's ``initial_solution`` $x_0$ and $\sigma_0 = 2$; the
 same KL bound eps for ProjectionPS, MORE and REPS (beta for ProjectionPS and MORE; MORE's ridge
-0.1), and ``csa_eps`` for their step-size-adapting variants ProjectionPS-CSA and CAS-MORE. One
+0.1) and ProjectionPS-CSA, and ``cas_more_eps`` for CAS-MORE. One
 run is one (algorithm, dimension): our algorithms search all problems of that dimension as one
 batch of independent distributions; CMA-ES ([`CMAES`][experiments.tools.cma_es.CMAES])
 runs them one after the other.
@@ -50,7 +50,7 @@ import torch
 
 from experiments.runner import Run
 from experiments.studies.plotting import save_figure, write_table, write_text
-from experiments.studies.searchers import CSA_EPS, SEARCHERS, make_searcher
+from experiments.studies.searchers import CAS_MORE_EPS, SEARCHERS, make_searcher
 
 __all__ = ["ALGOS", "TARGETS", "Config", "ecdf_area", "report", "run", "runs"]
 
@@ -78,9 +78,9 @@ class Config:
         functions: BBOB function numbers in [1, 24].
         instances: instance numbers, >= 1.
         budget: evaluations per problem divided by d, >= 10.
-        eps: the KL bound of ProjectionPS, MORE and REPS.
-        csa_eps: the KL bound of ProjectionPS-CSA and CAS-MORE (see
-            [`CSA_EPS`][experiments.studies.searchers.CSA_EPS]).
+        eps: the KL bound of ProjectionPS, ProjectionPS-CSA, MORE and REPS.
+        cas_more_eps: the KL bound of CAS-MORE (see
+            [`CAS_MORE_EPS`][experiments.studies.searchers.CAS_MORE_EPS]).
         beta: the entropy bound of ProjectionPS and MORE, in [0, eps).
         more_ridge: MORE's ridge penalty.
         sigma0: initial standard deviation, > 0.
@@ -94,7 +94,7 @@ class Config:
     instances: list[int] = field(default_factory=lambda: [1, 2, 3])
     budget: int = 1000
     eps: float = 0.1
-    csa_eps: float = CSA_EPS
+    cas_more_eps: float = CAS_MORE_EPS
     beta: float = 0.05
     more_ridge: float = 0.1
     sigma0: float = 2.0
@@ -115,8 +115,8 @@ class Config:
             raise ValueError(f"budget must be >= 10, got {self.budget}")
         if not self.eps > 0:
             raise ValueError(f"eps must be > 0, got {self.eps}")
-        if not self.csa_eps > 0:
-            raise ValueError(f"csa_eps must be > 0, got {self.csa_eps}")
+        if not self.cas_more_eps > 0:
+            raise ValueError(f"cas_more_eps must be > 0, got {self.cas_more_eps}")
         if not 0 <= self.beta < self.eps:
             raise ValueError(f"beta must be in [0, eps), got {self.beta}")
         if not self.more_ridge > 0:
@@ -156,7 +156,7 @@ def _search(cfg: Config, algo: str, problems: list[Any], seed: int) -> list[np.n
     x0 = np.stack([np.asarray(p.initial_solution, dtype=float) for p in problems])
     settings = {
         "eps": cfg.eps,
-        "csa_eps": cfg.csa_eps,
+        "cas_more_eps": cfg.cas_more_eps,
         "beta": cfg.beta,
         "more_ridge": cfg.more_ridge,
         "sigma0": cfg.sigma0,

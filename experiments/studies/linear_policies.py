@@ -40,7 +40,7 @@ import torch
 
 from experiments.runner import Run
 from experiments.studies.plotting import plot_mean_std, save_figure, write_table, write_text
-from experiments.studies.searchers import CSA_EPS, SEARCHERS, make_searcher
+from experiments.studies.searchers import CAS_MORE_EPS, SEARCHERS, make_searcher
 from experiments.tools.cma_es import CMAES
 
 __all__ = ["ALGOS", "MANIA", "THRESHOLDS", "Config", "episodes_to_reach", "report", "run", "runs"]
@@ -70,9 +70,9 @@ class Config:
             slower Hopper).
         iterations: search updates per run (K training episodes each).
         horizon: most steps per episode.
-        eps: the KL bound of ProjectionPS and MORE.
-        csa_eps: the KL bound of ProjectionPS-CSA and CAS-MORE (see
-            [`CSA_EPS`][experiments.studies.searchers.CSA_EPS]).
+        eps: the KL bound of ProjectionPS, ProjectionPS-CSA and MORE.
+        cas_more_eps: the KL bound of CAS-MORE (see
+            [`CAS_MORE_EPS`][experiments.studies.searchers.CAS_MORE_EPS]).
         beta: their entropy bound, in [0, eps).
         more_ridge: MORE's ridge penalty.
         sigma0: initial standard deviation of every policy parameter, > 0.
@@ -87,7 +87,7 @@ class Config:
     iterations: int = 100
     horizon: int = 1000
     eps: float = 0.1
-    csa_eps: float = CSA_EPS
+    cas_more_eps: float = CAS_MORE_EPS
     beta: float = 0.05
     more_ridge: float = 0.1
     sigma0: float = 0.2
@@ -115,8 +115,8 @@ class Config:
             raise ValueError(f"beta must be in [0, eps) with eps > 0, got {self.beta}, {self.eps}")
         if not self.sigma0 > 0:
             raise ValueError(f"sigma0 must be > 0, got {self.sigma0}")
-        if not self.csa_eps > 0:
-            raise ValueError(f"csa_eps must be > 0, got {self.csa_eps}")
+        if not self.cas_more_eps > 0:
+            raise ValueError(f"cas_more_eps must be > 0, got {self.cas_more_eps}")
 
     def seeds_of(self, env: str) -> list[int]:
         """The seeds ``env`` runs with."""
@@ -224,7 +224,7 @@ def run(cfg: Config, run: Run, writer: Any) -> dict[str, Any]:
         mean0,
         cov0,
         eps=cfg.eps,
-        csa_eps=cfg.csa_eps,
+        cas_more_eps=cfg.cas_more_eps,
         beta=cfg.beta,
         more_ridge=cfg.more_ridge,
         sigma0=cfg.sigma0,

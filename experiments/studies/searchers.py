@@ -6,7 +6,7 @@
   step-size adaptation inside the KL bound, and the cheaper inner solve (`PROJECTION_PS_CSA`);
 * ``MORE``: [`MORE`][rl.search.MORE] with the same bounds and a ridge penalty;
 * ``CAS-MORE``: MORE with ``step_size="csa"`` (Hüttenrauch and Neumann, JMLR 2024, with the
-  entropy rule enforced inside the KL bound); both ``-CSA`` methods take the KL bound `CSA_EPS`;
+  entropy rule enforced inside the KL bound), with its own KL bound `CAS_MORE_EPS`;
 * ``REPS``: [`REPS`][rl.search.REPS] with the KL bound alone;
 * ``CMA-ES``: [`CMAES`][experiments.tools.cma_es.CMAES], with neither bound.
 """
@@ -27,30 +27,23 @@ SEARCHERS: tuple[str, ...] = (
 )
 """Every searcher `make_searcher()` builds."""
 
-CSA_EPS: float = 0.5
-"""The KL bound of ``ProjectionPS-CSA`` and ``CAS-MORE`` in the studies: CAS-MORE's own bound on
-the mean step (its ``epsilon_mean``). On the generated quadratics of
-``experiments.benchmarks.step_size`` (seeds 200-202, d = 10) 0.5 beat 0.1 for both: log10 of
-the final gap (far sphere, far ellipsoid, ill-conditioned near) +1.62 / +3.29 / -1.72 against
-+2.11 / +3.96 / -1.35 for CAS-MORE, +1.50 / +3.70 / -1.00 against +2.65 / +4.99 / -1.44 for
-ProjectionPS-CSA; 1.0 was worse than 0.5 near the optimum for both."""
+CAS_MORE_EPS: float = 0.5
+"""The KL bound of ``CAS-MORE`` in the studies: CAS-MORE's own bound on its mean step (its
+``epsilon_mean``). On the generated quadratics of ``experiments.benchmarks.step_size`` (seeds
+200-202, d = 10) 0.5 beat 0.1: log10 of the final gap (far sphere, far ellipsoid,
+ill-conditioned near) +1.62 / +3.29 / -1.72 against +2.11 / +3.96 / -1.35; 1.0 was worse near
+the optimum (-0.99). ProjectionPS-CSA keeps the study's bound: at 0.5 it was better on the
+quadratics (+1.50 / +3.70 / -1.00) but diverged in the full BBOB run (f18 at d = 5; with rank
+utilities, another problem at d = 10), its mean and standard deviations growing until the
+returns overflowed."""
 
-PROJECTION_PS_CSA: dict[str, Any] = {
-    "step_size": "csa",
-    "start": "gradient",
-    "steps": 25,
-    "rank_utilities": True,
-}
+PROJECTION_PS_CSA: dict[str, Any] = {"step_size": "csa", "start": "gradient", "steps": 25}
 """``ProjectionPS-CSA``'s options: chosen with ``experiments.benchmarks.step_size`` on generated
-quadratics (seeds 200-202, d = 10, K = 10, 80 updates), where the gradient start with 25 steps
-matched or beat 100 steps from q on all three families at about a third of the time. Rank
-utilities keep one enormous return from flattening all the others: with raw standardized
-returns and KL <= 0.5 the full BBOB run at d = 5 diverged on f18 (instance 2: the mean at 5e3
-and the standard deviations at 7e3 after 604 updates, until the returns overflowed), with ranks
-it did not; on the quadratics they cost little at that bound (+1.69 / +3.54 / -0.82 against
-+1.50 / +3.70 / -1.00). The CSA constants keep the defaults of
+quadratics (seeds 200-202, d = 10, K = 10, 80 updates, KL <= 0.1), where the gradient start
+with 25 steps matched or beat 100 steps from q on all three families at about a third of the
+time. The CSA constants keep the defaults of
 [`CumulativeStepSize`][rl.search.base.CumulativeStepSize] (the direction normalisation, a gain
-of 2 and a larger KL share each traded one family for another)."""
+of 2, a larger KL share and rank utilities each traded one family for another or lost)."""
 
 
 def make_searcher(
@@ -64,7 +57,7 @@ def make_searcher(
     sigma0: float,
     population: int,
     seed: int,
-    csa_eps: float = CSA_EPS,
+    cas_more_eps: float = CAS_MORE_EPS,
 ) -> Any:
     """One searcher of `SEARCHERS` from ``N(mean, cov)``.
 
@@ -72,14 +65,14 @@ def make_searcher(
         algo: its name.
         mean: ``[d]`` or ``[B, d]`` (``CMA-ES``: ``[d]`` only).
         cov: ``[d, d]`` or ``[B, d, d]`` (``CMA-ES`` starts from ``sigma0`` instead).
-        eps: the KL bound of ProjectionPS, MORE and REPS.
+        eps: the KL bound of ProjectionPS, ProjectionPS-CSA, MORE and REPS.
         beta: the entropy-loss bound of ProjectionPS and MORE (unused by their ``-CSA``
             variants, whose entropy rule replaces it).
         more_ridge: MORE's ridge penalty.
         sigma0: CMA-ES's initial step size.
         population: CMA-ES's population (the others take K at each ``ask``).
         seed: the sampler's seed.
-        csa_eps: the KL bound of ProjectionPS-CSA and CAS-MORE.
+        cas_more_eps: the KL bound of CAS-MORE.
 
     Returns:
         The searcher (ask/tell).
@@ -95,11 +88,13 @@ def make_searcher(
     if algo == "ProjectionPS":
         return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed)
     if algo == "ProjectionPS-CSA":
-        return ProjectionPS(mean, cov, eps=csa_eps, beta=beta, seed=seed, **PROJECTION_PS_CSA)
+        return ProjectionPS(mean, cov, eps=eps, beta=beta, seed=seed, **PROJECTION_PS_CSA)
     if algo == "MORE":
         return MORE(mean, cov, eps=eps, beta=beta, ridge=more_ridge, seed=seed)
     if algo == "CAS-MORE":
-        return MORE(mean, cov, eps=csa_eps, beta=beta, ridge=more_ridge, seed=seed, step_size="csa")
+        return MORE(
+            mean, cov, eps=cas_more_eps, beta=beta, ridge=more_ridge, seed=seed, step_size="csa"
+        )
     if algo == "REPS":
         return REPS(mean, cov, eps=eps, seed=seed)
     raise ValueError(f"algo must be one of {list(SEARCHERS)}, got {algo!r}")
