@@ -39,8 +39,8 @@ class PositionalFunction(torch.autograd.Function):
     ``torch.func`` transforms) called with every argument of ``forward`` positional.
 
     ``Function.apply`` binds the arguments to ``forward``'s signature with ``inspect`` on every
-    call, which is a no-op then and costs about 45 us: a tenth of a two-category tempered
-    projection of one state (measured with cProfile). Outside transforms this ``apply`` goes
+    call, which is a no-op then and cost about 45 us (under cProfile) of the 0.4 ms of a
+    two-category tempered projection of one state. Outside transforms this ``apply`` goes
     straight to the C++ one, as torch's does after the binding; under transforms it is torch's.
     """
 

@@ -178,11 +178,6 @@ def _two_category_root(beta: float, device: torch.device) -> float:
     return 1e3 * v.exp().item()
 
 
-def v_scale(v: Tensor) -> Tensor:
-    """$s = e^v$ ``[...]`` as a factor of the logits ``[..., n]``."""
-    return v.exp().unsqueeze(-1)
-
-
 def _two_category_start(
     z: Tensor, beta: Tensor, sizes: tuple[int, ...], active: Tensor, allowed: Tensor | None
 ) -> Tensor | None:
@@ -259,7 +254,7 @@ def _temperature_root(
         if exact_start:  # the root of two categories from that of one bound (see below)
             # F there from the closed-form entropy of two categories (bernoulli_entropy of the
             # logit gap of the rounded s z, which is what a consumer's log_softmax sees)
-            sz = v_scale(start) * z
+            sz = start.exp().unsqueeze(-1) * z
             h0 = bernoulli_entropy((sz[..., 1] - sz[..., 0]).unsqueeze(-1))
             kl0 = (log_n - h0).clamp_min(tiny)
             if bool(((kl0.log() - h0.clamp_min(tiny).log() - log_ratio).abs() <= tol).all()):
