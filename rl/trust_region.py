@@ -41,6 +41,7 @@ from projection_layers.functional import (
     LOG_2PI,
     entropy_kl_projection,
     entropy_loss_shift,
+    entropy_shift,
     gaussian_entropy,
     gaussian_entropy_diag,
     gaussian_entropy_log_std,
@@ -243,42 +244,36 @@ class GaussianFamily(TrustRegionFamily):
         return gaussian_trust_region(p[0], p[1], q[0], q[1], eps, min_entropy, exact)
 
     def prepare(self, q: Params, eps: float, min_entropy: float) -> Params:
-        """For diagonal Gaussians: ``(mean, std, log std, beta_s, beta_s < eps)`` of q, with the
-        checks of `gaussian_trust_region()`'s layers on q's std done once here; other q as is."""
+        """For diagonal Gaussians: ``(mean, std, log std, beta_s < eps, H(q) - beta_s)`` of q
+        (the rows that take the paper's step, and the entropy step's target), with the checks
+        of `gaussian_trust_region()`'s layers on q's std done once here; other q as is."""
         mean, std = q[:2]
         if std.dim() != mean.dim():
             return q
         check_cholesky_diagonal("q_scale_tril (q's std)", std)
         beta_rel = (gaussian_entropy_diag(std).detach() - min_entropy).clamp_min(0.0)
         log_std = std.log()
-        # the entropy step's target H(q) - beta_s, as entropy_loss_shift forms it
         target = gaussian_entropy_log_std(log_std) - beta_rel
-        return mean, std, log_std, beta_rel, beta_rel < eps, target
+        return mean, std, log_std, beta_rel < eps, target
 
     def project_prepared(
         self, p: Params, prepared: Params, eps: float, min_entropy: float, exact: bool
     ) -> Params:
-        """`gaussian_trust_region()` with q's parts from `prepare` (the layers' diagonal path,
+        r"""`gaussian_trust_region()` with q's parts from `prepare` (the layers' diagonal path,
         without re-deriving and re-checking them per minibatch); full covariances take
         `project`. Branch-free (no host sync), so that it compiles into one graph: every row
-        takes the entropy step, then the KL step with the paper's $\\eta_2$ where
-        $\beta_s < \\epsilon$ and $\\eta_2 = \\epsilon/\\mathrm{KL}$ elsewhere, row by row, as
-        `gaussian_trust_region()` does."""
+        takes the entropy step (Prop. 2 for $\mathcal H(q) - \mathcal H(\pi) \le \beta_s$),
+        then the KL step with the paper's $\eta_2$ where $\beta_s < \epsilon$ and
+        $\eta_2 = \epsilon/\mathrm{KL}$ elsewhere, row by row, as `gaussian_trust_region()`
+        does."""
         if len(prepared) == 2:
             return self.project(p, prepared, eps, min_entropy, exact)
-        q_mean, q_std, q_log_std, beta_rel, paper, target = prepared
+        q_mean, _, q_log_std, paper, target = prepared
         mean, param = p[0], p[1].log()
         check_last_dim("mean_param", mean, q_mean.shape[-1])
         check_last_dim("tril_param", param, q_mean.shape[-1], trailing=1)
-        eps_t = as_bound(eps, q_mean)
-        # Prop. 2 for H(q) - H(pi) <= beta_s (entropy_loss_shift's ops): the shift is 0 with a
-        # 0 derivative where no state is below its target, which the acting policy's own
-        # entropy bound makes the common case, so eager mode leaves it out there
-        h = gaussian_entropy_log_std(param) - target
-        log_std = param
-        if th.compiler.is_compiling() or bool((h < 0).any()):
-            log_std = param + (th.relu(-h) / param.shape[-1]).unsqueeze(-1)
-        return kl_step_diag(mean, log_std, q_mean, q_log_std, eps_t, paper, exact)
+        log_std = param + entropy_shift(param, target).unsqueeze(-1)
+        return kl_step_diag(mean, log_std, q_mean, q_log_std, as_bound(eps, q_mean), paper, exact)
 
 
 class SoftmaxFamily(TrustRegionFamily):
