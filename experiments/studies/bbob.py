@@ -8,10 +8,10 @@ coco-experiment, functions 1-24, dimensions 2, 5, 10, 20, instances 1-3; a budge
 ``budget * d`` evaluations per problem; the same population for all algorithms,
 $K = \lfloor 4 + 3\ln d\rfloor$ samples per iteration; the initial distribution
 $\mathcal N(x_0, \sigma_0^2I)$ with COCO's ``initial_solution`` $x_0$ and $\sigma_0 = 2$; the
-same KL bound eps for ProjectionPS, MORE and REPS (beta for ProjectionPS and MORE; MORE's ridge
-0.1) and ProjectionPS-CSA, and ``cas_more_eps`` for CAS-MORE. One
-run is one (algorithm, dimension): our algorithms search all problems of that dimension as one
-batch of independent distributions; CMA-ES ([`CMAES`][experiments.tools.cma_es.CMAES])
+same KL bound eps for ProjectionPS, ProjectionPS-CSA, MORE and REPS (beta for ProjectionPS and
+MORE; MORE's ridge 0.1) and ``cas_more_eps`` for CAS-MORE. One run is one (algorithm,
+dimension): our algorithms search all problems of that dimension as one batch of independent
+distributions; CMA-ES ([`CMAES`][experiments.tools.cma_es.CMAES])
 runs them one after the other.
 
 **COCO's logger.** Each run records every evaluated point and then replays them, problem by

@@ -390,7 +390,9 @@ def report(cfg: Config, results: dict[str, dict], outdir: Path) -> None:
             *headers,
             "final return, mean [95% CI]",
             "min / max",
-            "reached the threshold (Swimmer 325, Hopper 3000): seeds; episodes",
+            "reached the threshold ("
+            + ", ".join(f"{e} {THRESHOLDS[e]:g}" for e in cfg.envs if e in THRESHOLDS)
+            + "): seeds; episodes",
             "Mania et al. (2018)",
         ],
         rows,
